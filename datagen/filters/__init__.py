@@ -1,0 +1,44 @@
+"""Filters decide which putative matches to keep. A filter returns a FilterResult (kept mask + model
++ statistics); it never deletes the putative set. Registry: a plain dict name → function."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from . import ransac
+
+
+@dataclass(frozen=True)
+class FilterConf:
+    name: str = "ransac"
+    threshold_px: float = 1.0  # at 3 px MAGSAC keeps near misses
+    confidence: float = 0.999
+    max_iters: int = 10000
+    checkpoint: str | None = None  # pruner filter (trainer issue)
+
+
+@dataclass
+class FilterResult:
+    kept: np.ndarray  # (N,) bool
+    model: np.ndarray | None = None  # (3, 3) F (pixels) or E (normalised), None if none found
+    model_kind: str | None = None  # 'F' | 'E'
+    error: str | None = None
+    info: dict = field(default_factory=dict)
+
+
+def no_filter(corr: np.ndarray, K1, K2, conf: FilterConf, seed: int) -> FilterResult:
+    return FilterResult(kept=np.ones(len(corr), bool))
+
+
+FILTERS: dict[str, Callable[..., FilterResult]] = {
+    "none": no_filter,
+    "ransac": ransac.ransac_filter,
+}
+
+
+def run_filter(corr, K1, K2, conf: FilterConf, seed: int) -> FilterResult:
+    if conf.name not in FILTERS:
+        raise ValueError(f"unknown filter {conf.name!r}; known: {', '.join(sorted(FILTERS))}")
+    return FILTERS[conf.name](corr, K1, K2, conf, seed)

@@ -1,0 +1,56 @@
+"""OpenCV SIFT with nearest-neighbour matching: the field's classic high-outlier putative set."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+
+@dataclass
+class SiftFeatures:
+    kpts: np.ndarray  # (n, 2) float32, original-image pixels
+    desc: np.ndarray  # (n, 128) float32
+
+
+class SiftMatcher:
+    """mode: 'nn' (all nearest neighbours kept), 'ratio' (Lowe ratio test), 'mutual' (mutual NN).
+
+    SIFT runs with contrastThreshold 1e-5 so that textured and weak images alike give ~n_features
+    keypoints, as in the OANet/CLNet dumps (2000 keypoints per image).
+    """
+
+    def __init__(self, conf, mode: str):
+        self.conf, self.mode = conf, mode
+        self.sift = cv2.SIFT_create(nfeatures=conf.n_features, contrastThreshold=1e-5)
+        self.bf = cv2.BFMatcher(cv2.NORM_L2)
+
+    def features(self, frame) -> SiftFeatures:
+        kps, desc = self.sift.detectAndCompute(frame.gray, None)
+        if desc is None or not kps:
+            return SiftFeatures(np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32))
+        kpts = np.array([k.pt for k in kps], np.float32) / np.float32(frame.scale)
+        return SiftFeatures(kpts, desc.astype(np.float32))
+
+    def match(self, fa: SiftFeatures, fb: SiftFeatures) -> tuple[np.ndarray, np.ndarray]:
+        from . import cap
+
+        if len(fa.desc) < 2 or len(fb.desc) < 2:
+            return np.zeros((0, 4), np.float32), np.zeros((0,), np.float32)
+        knn = self.bf.knnMatch(fa.desc, fb.desc, k=2)
+        qi = np.array([m[0].queryIdx for m in knn])
+        ti = np.array([m[0].trainIdx for m in knn])
+        d1 = np.array([m[0].distance for m in knn], np.float32)
+        d2 = np.array([m[1].distance for m in knn], np.float32)
+        ratio = d1 / np.maximum(d2, 1e-12)
+        keep = np.ones(len(qi), bool)
+        if self.mode == "ratio":
+            keep = ratio < self.conf.ratio
+        elif self.mode == "mutual":
+            back = self.bf.match(fb.desc, fa.desc)
+            best_back = np.full(len(fb.desc), -1)
+            best_back[[m.queryIdx for m in back]] = [m.trainIdx for m in back]
+            keep = best_back[ti] == qi
+        corr = np.concatenate([fa.kpts[qi[keep]], fb.kpts[ti[keep]]], axis=1).astype(np.float32)
+        score = (1.0 - ratio[keep]).astype(np.float32)
+        return cap(corr, score, self.conf.num_corr)

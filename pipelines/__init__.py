@@ -1,0 +1,1 @@
+"""dcorr.pipelines: orchestration only (presets, build, the Typer CLI)."""

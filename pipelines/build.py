@@ -1,0 +1,182 @@
+"""`dcorr build`: plan work units from sources, run them in a process pool, summarise.
+
+reader (sources.probe + pairs) → units → workers (datagen.worker.run_unit, each writes its own
+shard + manifest) → this process only tracks progress and writes DIR/dataset.json.
+"""
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import shutil
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+from dcorr.datagen.filters import FILTERS, FilterConf
+from dcorr.datagen.matchers import MatcherConf, resolve
+from dcorr.datagen.pairs import PairConf, chunk_pairs, select_pairs
+from dcorr.datagen.sources import SourceSpec, discover, probe, source_id
+from dcorr.datagen.worker import Unit, UnitConf, record_source_failure, run_unit
+from dcorr.datagen.writer import unit_done
+from dcorr.manifests.schema import SCHEMA_VERSION, dcorr_version
+
+
+@dataclass(frozen=True)
+class BuildConf:
+    sources: tuple[str, ...]
+    unit: UnitConf = field(default_factory=lambda: UnitConf(MatcherConf(), FilterConf()))
+    pairs: PairConf = field(default_factory=PairConf)
+    unit_pairs: int = 256  # pairs per work unit (one unit → one manifest, usually one shard)
+    domain: str = ""
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+
+class BuildError(RuntimeError):
+    """A build that cannot start (bad option, config clash with an existing DIR)."""
+
+
+def validate(conf: BuildConf) -> BuildConf:
+    name = resolve(conf.unit.matcher.name)
+    if conf.unit.filter.name not in FILTERS:
+        raise BuildError(f"unknown filter {conf.unit.filter.name!r}; known: {', '.join(sorted(FILTERS))}")
+    if conf.unit_pairs < 1:
+        raise BuildError("--unit-pairs must be >= 1")
+    return replace(conf, unit=replace(conf.unit, matcher=replace(conf.unit.matcher, name=name)))
+
+
+def plan(conf: BuildConf, out: Path) -> tuple[list[Unit], list[tuple[Unit, str, str]]]:
+    """Units to run, plus sources that failed to plan (unit, status, error). Cheap: no decoding."""
+    units, failed = [], []
+    for k, spec in enumerate(discover(list(conf.sources))):
+        sid = source_id(k, spec)
+        placeholder = Unit(f"{sid}-u00000", spec, sid, conf.domain, ())
+        if spec.kind == "invalid":
+            failed.append((placeholder, "no_media", spec.error))
+            continue
+        try:
+            info = probe(spec)
+        except Exception as e:  # noqa: BLE001 - zero-byte, truncated, not a video at all
+            failed.append((placeholder, "decode_error", f"{type(e).__name__}: {e}".strip()[:300]))
+            continue
+        pairs = select_pairs(info["n_frames"], info.get("fps"), conf.pairs, conf.unit.seed)
+        if not pairs:
+            failed.append((placeholder, "too_few_frames", f"{info['n_frames']} frame(s): no pair possible"))
+            continue
+        for c, chunk in enumerate(chunk_pairs(pairs, conf.unit_pairs)):
+            units.append(Unit(f"{sid}-u{c:05d}", spec, sid, conf.domain, tuple(chunk), info.get("fps")))
+    return units, failed
+
+
+_QUEUE = None
+
+
+def _init_worker(q):
+    global _QUEUE
+    _QUEUE = q
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+
+def _run(args):
+    unit, uconf, out = args
+    return unit.name, run_unit(unit, uconf, out, _QUEUE)
+
+
+def _check_config(out: Path, conf: BuildConf) -> None:
+    meta = out / "dataset.json"
+    if meta.exists():
+        old = json.loads(meta.read_text())
+        if old.get("config") != json.loads(json.dumps(conf.to_json())):
+            raise BuildError(f"{out} holds a dataset built with a different config; use a new --out or --overwrite")
+
+
+def main(conf: BuildConf, out: Path, workers: int | None = None, overwrite: bool = False, quiet: bool = False) -> dict:
+    """Build (or resume) a dataset in `out`. Returns the summary also written to out/dataset.json."""
+    conf = validate(conf)
+    out = Path(out)
+    if overwrite and out.exists():
+        shutil.rmtree(out)
+    out.mkdir(parents=True, exist_ok=True)
+    _check_config(out, conf)
+    shutil.rmtree(out / ".tmp", ignore_errors=True)  # leftovers of a killed run: never visible, always redone
+    units, failed = plan(conf, out)
+    for unit, status, error in failed:
+        if not unit_done(out, unit.name):
+            record_source_failure(str(out), unit, conf.unit, status, error)
+    todo = [u for u in units if not unit_done(out, u.name)]
+    _write_dataset_json(out, conf, done=False)
+    workers = max(1, min(workers or os.cpu_count() or 1, len(todo) or 1))
+    total = sum(len(u.pairs) for u in todo)
+    _execute(todo, conf.unit, out, workers, total, quiet)
+    shutil.rmtree(out / ".tmp", ignore_errors=True)
+    return _write_dataset_json(out, conf, done=True)
+
+
+def _execute(todo: list[Unit], uconf: UnitConf, out: Path, workers: int, total: int, quiet: bool) -> None:
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    cols = (TextColumn("[bold]build"), BarColumn(), MofNCompleteColumn(), TextColumn("pairs"),
+            TextColumn("{task.fields[rate]} pairs/s"), TimeRemainingColumn())
+    with Progress(*cols, disable=quiet, transient=False) as bar:
+        task = bar.add_task("build", total=total, rate="-")
+        if workers == 1:
+            import queue as queue_mod
+
+            q = queue_mod.SimpleQueue()
+            for u in todo:
+                run_unit(u, uconf, str(out), q)
+                _drain(q, bar, task)
+            return
+        ctx = mp.get_context("spawn")  # workers import cv2/av fresh: no forked threads or locks
+        q = ctx.Queue()
+        with ctx.Pool(workers, initializer=_init_worker, initargs=(q,), maxtasksperchild=64) as pool:
+            pending = pool.imap_unordered(_run, [(u, uconf, str(out)) for u in todo])
+            done = 0
+            while done < len(todo):
+                try:
+                    pending.next(timeout=0.2)
+                    done += 1
+                except mp.TimeoutError:
+                    pass
+                _drain(q, bar, task)
+        _drain(q, bar, task)
+
+
+def _drain(q, bar, task) -> None:
+    n = 0
+    while True:
+        try:
+            n += q.get_nowait()
+        except Exception:  # noqa: BLE001 - queue.Empty from either queue kind
+            break
+    if n:
+        bar.advance(task, n)
+        t = bar.tasks[task]
+        if t.elapsed:
+            bar.update(task, rate=f"{t.completed / t.elapsed:.1f}")
+
+
+def _write_dataset_json(out: Path, conf: BuildConf, done: bool) -> dict:
+    import pyarrow.compute as pc
+    import pyarrow.dataset as ds
+
+    counts: dict[str, int] = {}
+    n_units = 0
+    mdir = out / "manifests"
+    if mdir.exists() and any(mdir.glob("*.parquet")):
+        tab = ds.dataset(str(mdir), format="parquet").to_table(columns=["status"])
+        vc = pc.value_counts(tab["status"]).to_pylist()
+        counts = {d["values"]: d["counts"] for d in sorted(vc, key=lambda d: d["values"])}
+        n_units = len(list(mdir.glob("*.parquet")))
+    summary = {"schema_version": SCHEMA_VERSION, "dcorr_version": dcorr_version(), "seed": conf.unit.seed,
+               "config": conf.to_json(), "complete": done, "units_done": n_units,
+               "pairs_attempted": sum(counts.values()), "pairs_ok": counts.get("ok", 0), "status_counts": counts,
+               "shards": sorted(p.name for p in (out / "shards").glob("*.tar")) if (out / "shards").exists() else []}
+    tmp = out / ".dataset.json.tmp"
+    tmp.write_text(json.dumps(summary, indent=2, sort_keys=True))
+    os.replace(tmp, out / "dataset.json")
+    return summary
+
+
+__all__ = ["BuildConf", "BuildError", "main", "plan", "SourceSpec"]
