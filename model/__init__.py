@@ -1,1 +1,12 @@
-"""dcorr.model."""
+"""dcorr.model: correspondence encoders (CorrFormer, CLNet), CorrMAE pre-training, the iterative
+pruner, losses and the field's metrics. Pure PyTorch (+ OpenCV for pose recovery in metrics);
+no dependency on the data engine.
+
+Tensor layout follows the peers: features are (B, C, N, 1) so 1×1 Conv2d acts per correspondence;
+correspondences are (B, N, 4) normalised coordinates [x1, y1, x2, y2].
+"""
+from .corrmae import CorrMAE, CorrMAEConf
+from .encoders import ENCODERS
+from .pruner import Pruner, PrunerConf
+
+__all__ = ["ENCODERS", "CorrMAE", "CorrMAEConf", "Pruner", "PrunerConf"]

@@ -26,7 +26,7 @@ class BuildConf:
     sources: tuple[str, ...]
     unit: UnitConf = field(default_factory=lambda: UnitConf(MatcherConf(), FilterConf()))
     pairs: PairConf = field(default_factory=PairConf)
-    unit_pairs: int = 256  # pairs per work unit (one unit → one manifest, usually one shard)
+    unit_pairs: int = 128  # pairs per work unit (one unit → one manifest, usually one shard)
     domain: str = ""
 
     def to_json(self) -> dict:

@@ -43,7 +43,7 @@ def build(
     ransac_px: Annotated[float, typer.Option(help="RANSAC threshold (px)")] = 1.0,
     min_motion: Annotated[float, typer.Option(help="min median inlier motion (px), else 'static'")] = 2.0,
     min_matches: Annotated[int, typer.Option(help="min geometric inliers, else 'too_few_matches'")] = 30,
-    unit_pairs: Annotated[int, typer.Option(help="pairs per work unit")] = 256,
+    unit_pairs: Annotated[int, typer.Option(help="pairs per work unit")] = 128,
     shard_maxcount: Annotated[int, typer.Option(help="samples per tar at most")] = 1000,
     shard_maxsize: Annotated[float, typer.Option(help="bytes per tar at most")] = 512e6,
     domain: Annotated[str, typer.Option(help="domain tag recorded in the manifest")] = "",

@@ -39,3 +39,26 @@ def plane_homography(i: int, j: int, seed: int = 0) -> np.ndarray:
     d_c = d_w + n_c @ ti
     H = K @ (R + np.outer(t, n_c) / d_c) @ np.linalg.inv(K)
     return H / H[2, 2]
+
+
+def random_rotation(rng, max_deg: float) -> np.ndarray:
+    import cv2
+
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    return cv2.Rodrigues(axis * np.radians(rng.uniform(0.3, 1.0) * max_deg))[0]
+
+
+def synthetic_correspondences(rng, n: int, inlier_ratio: float, max_deg: float = 15.0, noise: float = 0.0):
+    """Two calibrated views of random 3-D points: (corr (n, 4) normalised, is_inlier (n,), R, t).
+    Outliers keep their image-1 point and get a random image-2 point in the same range."""
+    R = random_rotation(rng, max_deg)
+    t = rng.normal(size=3)
+    t /= np.linalg.norm(t)
+    X = np.c_[rng.uniform(-1.5, 1.5, (n, 2)), rng.uniform(3, 8, n)]
+    x1 = X[:, :2] / X[:, 2:]
+    X2 = X @ R.T + t * 0.5
+    x2 = X2[:, :2] / X2[:, 2:]
+    inl = rng.random(n) < inlier_ratio
+    x2 = np.where(inl[:, None], x2 + rng.normal(0, noise, x2.shape), rng.uniform(x2.min(0), x2.max(0), x2.shape))
+    return np.c_[x1, x2], inl, R, t

@@ -1,0 +1,241 @@
+"""The model: exact geometry, hand-computed metrics and losses, parameter budgets, and real training
+steps that must learn (CorrMAE reconstruction; a tiny pruner overfitting a batch)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from dcorr.model import CorrMAE, CorrMAEConf, Pruner, PrunerConf
+from dcorr.model.blocks import knn
+from dcorr.model.encoders import SpectralGCN
+from dcorr.model.geometry import sym_epipolar, weighted_eight_point
+from dcorr.model.losses import classification_loss, essential_loss
+from dcorr.model.metrics import oanet_map, pose_auc, pose_error, pose_from_essential, precision_recall_f1
+from dcorr.model.pruner import load_encoder_weights
+from helpers import synthetic_correspondences
+
+
+def skew(v):
+    return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+
+
+def ref_sym_epipolar(x, E):
+    """float64 reference, written out per correspondence."""
+    out = []
+    for x1, y1, x2, y2 in x:
+        p1, p2 = np.array([x1, y1, 1.0]), np.array([x2, y2, 1.0])
+        Ep1, Etp2 = E @ p1, E.T @ p2
+        out.append((p2 @ E @ p1) ** 2 * (1 / (Ep1[0] ** 2 + Ep1[1] ** 2) + 1 / (Etp2[0] ** 2 + Etp2[1] ** 2)))
+    return np.array(out)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_weighted_eight_point_recovers_E_exactly(seed):
+    rng = np.random.default_rng(seed)
+    corr, inl, R, t = synthetic_correspondences(rng, 300, 0.5)
+    E_gt = skew(t) @ R
+    E_gt /= np.linalg.norm(E_gt)
+    x = torch.from_numpy(corr)[None]
+    w = torch.from_numpy(inl.astype(np.float64))[None]  # outliers get zero weight
+    E = weighted_eight_point(x, w)[0].numpy()
+    assert min(np.abs(E - E_gt).max(), np.abs(E + E_gt).max()) < 1e-8
+    # and the pose decomposed from it is exact
+    Rr, tr = pose_from_essential(E, corr[inl, :2], corr[inl, 2:])
+    assert pose_error(R, t, Rr, tr) < 1e-4
+
+
+def test_sym_epipolar_matches_float64_reference():
+    rng = np.random.default_rng(3)
+    corr, _, R, t = synthetic_correspondences(rng, 50, 0.3)
+    E = skew(t) @ R
+    ref = ref_sym_epipolar(corr, E)
+    got = sym_epipolar(torch.from_numpy(corr)[None], torch.from_numpy(E)[None])[0].numpy()
+    np.testing.assert_allclose(got, ref, rtol=1e-9, atol=1e-15)
+    from dcorr.datagen.labels import sym_epipolar as np_sym
+
+    np.testing.assert_allclose(np_sym(corr[:, :2], corr[:, 2:], E), ref, rtol=1e-9, atol=1e-15)
+
+
+def test_auc_and_oanet_map_on_a_hand_made_list():
+    errs = [1.0, 3.0, float("inf"), 7.0]
+    # recall curve (0,0) (1,.25) (3,.5) (7,.75), flat after; trapezoids by hand:
+    # @5: (.125 + .75 + 1.0) / 5; @10: (.125 + .75 + 2.5 + 2.25) / 10; @20: (.125 + .75 + 2.5 + 9.75) / 20
+    np.testing.assert_allclose(pose_auc(errs), [0.375, 0.5625, 0.65625])
+    # OANet: per-5° accuracy cumulated [.5, .75, .75, .75], averaged up to t
+    np.testing.assert_allclose(oanet_map(errs), [0.5, 0.625, 0.6875])
+    assert all(m >= a for m, a in zip(oanet_map(errs), pose_auc(errs)))
+
+
+def test_pose_error_definition():
+    rng = np.random.default_rng(0)
+    R = np.eye(3)
+    import cv2
+
+    R10 = cv2.Rodrigues(np.array([0, 0, np.radians(10)]))[0]
+    t = rng.normal(size=3)
+    assert pose_error(R, t, R10, t) == pytest.approx(10.0, abs=1e-9)
+    assert pose_error(R, t, R, -t) == pytest.approx(0.0, abs=1e-6)  # the sign of t is not observable
+    assert pose_error(R, t, None, None) == float("inf")
+
+
+def test_precision_recall_f1():
+    pred = np.array([1, 1, 0, 0, 1], bool)
+    gt = np.array([1, 0, 1, 0, 1], bool)
+    p, r, f = precision_recall_f1(pred, gt)
+    assert (p, r) == (pytest.approx(2 / 3), pytest.approx(2 / 3)) and f == pytest.approx(2 / 3)
+    assert precision_recall_f1(np.zeros(5, bool), gt) == (0.0, 0.0, 0.0)
+
+
+def test_classification_loss_equals_direct_formula():
+    th = 1e-4
+    d = torch.tensor([[0.5e-4, 2e-4, 0.9e-4, 5e-3], [1e-5, 1e-5, 3e-4, 1e-3]])
+    logit = torch.tensor([[0.3, -1.2, 2.0, 0.1], [1.0, -0.5, 0.2, -2.0]])
+    idx = torch.arange(4).expand(2, 4)
+    got = classification_loss([logit], [idx], d, th)
+    # by hand: label, μ, pos weight = max(#neg/#pos, 1) per row
+    y = (d < th).float()
+    mu = torch.where(y > 0, torch.exp(-(d - th).abs() / th), torch.ones_like(d))
+    pw = torch.tensor([[max(2 / 2, 1.0)], [max(2 / 2, 1.0)]])
+    z = mu * logit
+    per = -(pw * y * torch.log(torch.sigmoid(z)) + (1 - y) * torch.log(1 - torch.sigmoid(z)))
+    assert got.item() == pytest.approx(per.mean().item(), rel=1e-6)
+    # an unbalanced row: 1 positive, 3 negatives → weight 3
+    d2 = torch.tensor([[1e-5, 1.0, 1.0, 1.0]])
+    got2 = classification_loss([logit[:1]], [idx[:1]], d2, th)
+    ref2 = F.binary_cross_entropy_with_logits(torch.tensor([[torch.exp(torch.tensor(-0.9)) * 0.3, -1.2, 2.0, 0.1]]),
+                                              (d2 < th).float(), pos_weight=torch.tensor([[3.0]]))
+    assert got2.item() == pytest.approx(ref2.item(), rel=1e-6)
+
+
+def test_essential_loss_is_zero_at_gt_and_clamped():
+    rng = np.random.default_rng(5)
+    corr, inl, R, t = synthetic_correspondences(rng, 400, 1.0)
+    E = torch.from_numpy(skew(t) @ R)[None]
+    virt = torch.from_numpy(corr)[None]
+    assert essential_loss(E, virt).item() < 1e-20
+    wrong = torch.from_numpy(skew(np.array([1.0, 0, 0])) @ np.eye(3))[None]
+    assert 0 < essential_loss(wrong, virt).item() <= 0.1
+
+
+def test_knn_chunked_equals_brute_force():
+    x = torch.randn(2, 16, 700)
+    got = knn(x, 9, chunk=128)
+    d = ((x.transpose(1, 2)[:, :, None] - x.transpose(1, 2)[:, None]) ** 2).sum(-1)
+    ref = d.topk(9, largest=False).indices
+    assert (got[..., 0] == torch.arange(700)).all()  # each point is its own first neighbour
+    assert torch.equal(torch.sort(got, -1).values, torch.sort(ref, -1).values)
+
+
+def test_low_rank_gcn_equals_dense_graph():
+    torch.manual_seed(0)
+    gcn = SpectralGCN(8).eval()
+    x, logit = torch.randn(2, 8, 50, 1), torch.randn(2, 50)
+    w = torch.relu(torch.tanh(logit))
+    A = w[:, :, None] * w[:, None, :] + torch.eye(50)
+    Dm = torch.diag_embed(A.sum(-1).rsqrt())
+    L = Dm @ A @ Dm
+    dense = gcn.conv((L @ x.squeeze(-1).transpose(1, 2)).transpose(1, 2).unsqueeze(-1))
+    torch.testing.assert_close(gcn(x, logit), dense, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("name,target,tol", [("corrformer-small", 2.51e6, 0.05), ("corrformer-base", 4.10e6, 0.05),
+                                             ("clnet", 1_267_334, 0.01)])
+def test_parameter_budgets(name, target, tol):
+    n = sum(p.numel() for p in Pruner(PrunerConf(encoder=name)).parameters())
+    assert abs(n - target) / target < tol, f"{name}: {n:,} vs {target:,.0f}"
+
+
+def test_flow_block_parameter_count():
+    from dcorr.model.blocks import FlowBlock
+
+    assert sum(p.numel() for p in FlowBlock(128).parameters()) == 198_272
+
+
+@pytest.mark.parametrize("encoder", ["corrformer-small", "clnet"])
+def test_pretrained_encoder_loads_into_pruner_by_name(encoder):
+    torch.manual_seed(0)
+    mae = CorrMAE(CorrMAEConf(encoder=encoder, channels=32))
+    with torch.no_grad():
+        for p in mae.parameters():
+            p.add_(torch.randn_like(p))  # distinct from any fresh init
+    pruner = Pruner(PrunerConf(encoder=encoder, channels=32))
+    loaded, skipped = load_encoder_weights(pruner, mae.state_dict())
+    st = pruner.state_dict()
+    src = mae.encoder_state()
+    assert all(torch.equal(st[f"stages.0.{k}"], v) for k, v in src.items())  # stage 1 takes all of it
+    assert len([k for k in loaded if k.startswith("stages.0.")]) == len(src) and not skipped
+    # stage 2 (k = 6, more input channels) takes what fits: the flow-attention blocks at least
+    if encoder.startswith("corrformer"):
+        k = "encoder.self_blocks.0.attn.q.weight"
+        assert torch.equal(st[f"stages.1.{k}"], src[k])
+
+
+def test_bf16_autocast_gradients_are_finite_on_cpu():
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    corr, inl, R, t = synthetic_correspondences(rng, 256, 0.3)
+    x = torch.from_numpy(corr).float()[None].repeat(2, 1, 1)
+    d = torch.from_numpy(ref_sym_epipolar(corr, skew(t) @ R)).float()[None].repeat(2, 1)
+    model = Pruner(PrunerConf(channels=32))
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = model(x)
+        loss = classification_loss(out["logits"], out["indices"], d) + essential_loss(out["e_hat"], x)
+    loss.backward()
+    grads = [p.grad for p in model.parameters() if p.grad is not None]
+    assert grads and all(torch.isfinite(g).all() for g in grads)
+
+
+def inlier_sets(rng, batch: int, m: int) -> torch.Tensor:
+    return torch.from_numpy(np.stack([synthetic_correspondences(rng, m, 1.0)[0] for _ in range(batch)])).float()
+
+
+def test_corrmae_training_reduces_reconstruction_loss():
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    mae = CorrMAE(CorrMAEConf(channels=32))
+    opt = torch.optim.AdamW(mae.parameters(), lr=2e-3, weight_decay=0.05)
+    data = [inlier_sets(rng, 8, 128) for _ in range(16)]
+    first, last = [], []
+    for step in range(240):
+        out = mae(data[step % len(data)])
+        opt.zero_grad()
+        out["loss"].backward()
+        opt.step()
+        rec = (out["rec_a"] + out["rec_b"]).item()
+        (first if step < 16 else last).append(rec)
+    before, after = np.mean(first), np.mean(last[-16:])
+    print(f"CorrMAE reconstruction loss {before:.4f} → {after:.4f}")
+    assert after < before / 5
+
+
+def test_tiny_pruner_overfits_a_fixed_batch():
+    torch.manual_seed(0)
+    rng = np.random.default_rng(1)
+    pairs = [synthetic_correspondences(rng, 256, 0.4, noise=1e-4) for _ in range(4)]
+    x = torch.from_numpy(np.stack([p[0] for p in pairs])).float()
+    d = torch.from_numpy(np.stack([ref_sym_epipolar(p[0], skew(p[3]) @ p[2]) for p in pairs])).float()
+    label = d < 1e-4
+    model = Pruner(PrunerConf(channels=32))
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    for step in range(200):
+        out = model(x)
+        loss = classification_loss(out["logits"], out["indices"], d)
+        if step >= 60:
+            loss = loss + 0.5 * essential_loss(out["e_hat"], x * label[..., None])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    model.eval()
+    with torch.no_grad():
+        out = model(x)
+    acc = ((out["logits"][0] > 0) == label).float().mean().item()
+    errs = []
+    for b, (corr, inl, R, t) in enumerate(pairs):
+        E = out["e_hat"][b].double().numpy()
+        Rr, tr = pose_from_essential(E, corr[inl, :2], corr[inl, 2:])
+        errs.append(pose_error(R, t, Rr, tr))
+    print(f"tiny pruner: stage-1 accuracy {acc:.3f}, pose errors {np.round(errs, 2)}")
+    assert acc > 0.95
+    assert max(errs) < 5.0
