@@ -114,7 +114,10 @@ def pair_key(unit: Unit, i: int, j: int) -> str:
 
 
 def run_unit(unit: Unit, conf: UnitConf, out_dir: str, progress=None) -> dict:
-    """Process and commit one unit. Returns counts by status. Never raises for bad input."""
+    """Process and commit one unit. Returns counts by status. Never raises for bad input.
+
+    progress: optional callable, called with 1 after each pair (a queue's put, a bar's advance).
+    """
     import cv2
 
     cv2.setNumThreads(1)  # one process per core: no oversubscription
@@ -155,7 +158,7 @@ def run_unit(unit: Unit, conf: UnitConf, out_dir: str, progress=None) -> dict:
                     row["shard"] = writer.write(sample)
             rows.append(row)
             if progress is not None:
-                progress.put(1)
+                progress(1)
         for f in [f for f in cache if last_use.get(f, -1) <= idx]:
             del cache[f]
     writer.commit(rows)

@@ -57,36 +57,43 @@ class _Gate(nn.Sequential):
                          nn.Conv2d(hidden, channels, 1), nn.BatchNorm2d(channels))
 
 
-def _pointcn(c: int) -> nn.Sequential:
-    return nn.Sequential(nn.InstanceNorm2d(c, eps=1e-3), nn.BatchNorm2d(c), nn.GELU(), nn.Conv2d(c, c, 1),
-                         nn.InstanceNorm2d(c, eps=1e-3), nn.BatchNorm2d(c), nn.GELU(), nn.Conv2d(c, c, 1))
-
-
 class GraphAttention(nn.Module):
-    """Graph attention over a kNN graph (after VSFormer's GAB): embed 2C → C, then three residual
-    gates from mean + max pooling: over channels (a weight per neighbour slot), over points (a weight
-    per channel and slot), over neighbours (a weight per channel and point). (B, 2C, N, k) → (B, C, N, k)."""
+    """Graph attention over the kNN graph (after VSFormer's GAB): edge features [f_i, f_i − f_ij]
+    embedded 2C → C, then three residual sigmoid gates from mean + max pooling: over channels (a
+    weight per neighbour slot), over points (per channel and slot), over neighbours (per channel
+    and point). x: (B, C, N, 1) → (B, C, N, k).
+
+    The 1×1 embedding is linear in the edge feature, so W·[f_i, f_i − f_j] = (W₁ + W₂) f_i − W₂ f_j
+    is computed per point and gathered: k = 9× fewer multiply-adds than embedding every edge, same
+    result. VSFormer's point-wise convs *inside* the graph run here after aggregation instead (the
+    encoder's local residual blocks): the same parameters at 1/k of the cost.
+    """
 
     def __init__(self, channels: int, k: int):
         super().__init__()
-        self.embed = nn.Sequential(nn.Conv2d(2 * channels, channels, 1), nn.InstanceNorm2d(channels),
-                                   nn.BatchNorm2d(channels))
+        self.k = k
+        self.embed = nn.Conv2d(2 * channels, channels, 1)
+        self.norm = nn.Sequential(nn.InstanceNorm2d(channels), nn.BatchNorm2d(channels))
         self.slot_gate = _Gate(k, 3)  # acts on (B, k, N, 1): which neighbour slots matter
-        self.pcn1, self.nb_gate = _pointcn(channels), _Gate(channels, channels // 4)
-        self.pcn2, self.ch_gate = _pointcn(channels), _Gate(channels, channels // 4)
+        self.nb_gate = _Gate(channels, channels // 4)
+        self.ch_gate = _Gate(channels, channels // 4)
 
     @staticmethod
     def _pool(x: torch.Tensor, dim: int) -> torch.Tensor:
         return x.mean(dim, keepdim=True) + x.amax(dim, keepdim=True)
 
-    def forward(self, g: torch.Tensor) -> torch.Tensor:
-        g = self.embed(g)
-        a = self.slot_gate(self._pool(g, 1).transpose(1, 3))  # (B, k, N, 1)
-        g = g + g * torch.sigmoid(a.transpose(1, 3))
-        h = self.pcn1(g)
-        g = g + h * torch.sigmoid(self.nb_gate(self._pool(h, 2)))  # pooled over points
-        h = self.pcn2(g)
-        return g + h * torch.sigmoid(self.ch_gate(self._pool(h, 3)))  # pooled over neighbours
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        B, C, N, _ = x.shape
+        f = x.view(B, C, N)
+        w = self.embed.weight.view(C, 2 * C)
+        centre = torch.einsum("oc,bcn->bon", w[:, :C] + w[:, C:], f) + self.embed.bias.view(1, C, 1)
+        other = torch.einsum("oc,bcn->bon", w[:, C:], f)
+        idx = knn(f, self.k).reshape(B, 1, N * self.k).expand(B, C, N * self.k)
+        g = centre.unsqueeze(-1) - torch.gather(other, 2, idx).view(B, C, N, self.k)
+        g = self.norm(g)
+        g = g + g * torch.sigmoid(self.slot_gate(self._pool(g, 1).transpose(1, 3)).transpose(1, 3))
+        g = g + g * torch.sigmoid(self.nb_gate(self._pool(g, 2)))
+        return g + g * torch.sigmoid(self.ch_gate(self._pool(g, 3)))
 
 
 class AnnularConv(nn.Module):

@@ -6,8 +6,9 @@ Parameter budget of the full π = 2 pruner (C = 128; stage 1 k = 9, 4 input chan
 4 + stage-1 logit sets as input) — printed by `bench/model_bench.py` and checked in tests:
 
 corrformer-small (paper: 2.51 M) = 2,475,165 (−1.4 %); corrformer-base (paper: 4.10 M) = 4,061,341 (−0.9 %)
-  per stage: projection 896 / 1,024 · graph attention 117,658 / 117,631 · annular conv 99,072 / 82,688
-             · 4 residual blocks on the local stream 134,144 · L layers × 396,544 · heads (below)
+  per stage (stage 1 / stage 2): projection 896 / 1,024 · graph attention 50,586 / 50,559 · annular
+             conv 99,072 / 82,688 · 6 residual blocks on the local stream 201,216 · L layers × 396,544
+             · heads (below)
   a *layer* is two flow-attention blocks (198,272 each): self-attention, then cross-attention
   between the streams; both blocks are shared by the global and the local stream. This is what
   makes Base − Small = 2 stages × 2 layers × 2 × 198,272 = 1.59 M, the paper's difference.
@@ -34,7 +35,7 @@ class CorrFormer(nn.Module):
     blocks) and a global stream (the projected features), passed together through L layers of
     weight-shared flow-attention blocks, then summed."""
 
-    def __init__(self, channels: int = 128, k: int = 9, layers: int = 2, heads: int = 4, local_blocks: int = 4):
+    def __init__(self, channels: int = 128, k: int = 9, layers: int = 2, heads: int = 4, local_blocks: int = 6):
         super().__init__()
         self.k = k
         self.gattn = GraphAttention(channels, k)
@@ -45,7 +46,7 @@ class CorrFormer(nn.Module):
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
         """x: (B, C, N, 1) → ((B, C, N, 1), [])."""
-        loc = self.local(self.aconv(self.gattn(graph_feature(x, self.k))))
+        loc = self.local(self.aconv(self.gattn(x)))
         g, h = to_tokens(x), to_tokens(loc)
         for sa, ca in zip(self.self_blocks, self.cross_blocks):
             g, h = sa(g), sa(h)

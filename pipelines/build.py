@@ -9,6 +9,7 @@ import json
 import multiprocessing as mp
 import os
 import shutil
+import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -70,17 +71,17 @@ def plan(conf: BuildConf, out: Path) -> tuple[list[Unit], list[tuple[Unit, str, 
 
 
 _QUEUE = None
+_ONE_THREAD = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
 def _init_worker(q):
     global _QUEUE
     _QUEUE = q
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
 def _run(args):
     unit, uconf, out = args
-    return unit.name, run_unit(unit, uconf, out, _QUEUE)
+    return unit.name, run_unit(unit, uconf, out, _QUEUE.put)
 
 
 def _check_config(out: Path, conf: BuildConf) -> None:
@@ -121,16 +122,28 @@ def _execute(todo: list[Unit], uconf: UnitConf, out: Path, workers: int, total: 
     with Progress(*cols, disable=quiet, transient=False) as bar:
         task = bar.add_task("build", total=total, rate="-")
         if workers == 1:
-            import queue as queue_mod
+            t0 = time.perf_counter()
 
-            q = queue_mod.SimpleQueue()
+            def advance(n):
+                bar.advance(task, n)
+                bar.update(task, rate=f"{bar.tasks[task].completed / (time.perf_counter() - t0):.1f}")
+
             for u in todo:
-                run_unit(u, uconf, str(out), q)
-                _drain(q, bar, task)
+                run_unit(u, uconf, str(out), advance)
             return
-        ctx = mp.get_context("spawn")  # workers import cv2/av fresh: no forked threads or locks
+        # forkserver: workers fork from a clean server that has imported the worker once (webdataset
+        # pulls in torch: ~1 s per spawned process), and never inherit this process's progress thread
+        ctx = mp.get_context("forkserver")
+        ctx.set_forkserver_preload(["dcorr.datagen.worker"])
         q = ctx.Queue()
-        with ctx.Pool(workers, initializer=_init_worker, initargs=(q,), maxtasksperchild=64) as pool:
+        saved = {k: os.environ.get(k) for k in _ONE_THREAD}
+        os.environ.update(_ONE_THREAD)  # read by the server's BLAS / OpenMP at import: one thread per worker
+        try:
+            pool = ctx.Pool(workers, initializer=_init_worker, initargs=(q,), maxtasksperchild=64)
+        finally:
+            for k, v in saved.items():
+                os.environ.pop(k) if v is None else os.environ.__setitem__(k, v)
+        with pool:
             pending = pool.imap_unordered(_run, [(u, uconf, str(out)) for u in todo])
             done = 0
             while done < len(todo):
