@@ -83,8 +83,10 @@ def main() -> None:
                     cmd = [sys.executable, __file__, "--child", f"{enc}:{b}:{dev}:{int(bw)}", "--n", str(a.n),
                            "--repeats", str(a.repeats), "--threads", str(a.threads)]
                     out = subprocess.run(cmd, capture_output=True, text=True)
-                    if out.returncode != 0:
-                        print(out.stderr[-2000:], file=sys.stderr)
+                    if out.returncode != 0:  # e.g. killed for memory
+                        print(f"{enc} B={b} {dev} {'fwd+bwd' if bw else 'fwd'}: failed (exit {out.returncode}) "
+                              f"{out.stderr[-300:]}", file=sys.stderr)
+                        rows.append((dev, b, "fwd+bwd" if bw else "fwd", enc, 0, float("nan"), float("nan"), float("nan")))
                         continue
                     res[enc] = json.loads(out.stdout.strip().splitlines()[-1])
                 base = res.get("clnet", {}).get("ms")

@@ -68,7 +68,7 @@ def process_pair(matcher, conf: UnitConf, unit: Unit, key: str, f0, f1, feats0, 
     seed = pair_seed(conf.seed, key)
     if n < conf.min_matches:
         return {**row, "n_kept": 0, "status": "too_few_matches", "error": f"{n} putative matches"}, None
-    res = run_filter(corr, f0.K, f1.K, conf.filter, seed)
+    res = run_filter(corr, f0.K, f1.K, conf.filter, seed, sizes=(f0.orig_size, f1.orig_size))
     if res.error is not None and conf.filter.name != "none":
         return {**row, "n_kept": 0, "status": "filter_error", "error": res.error}, None
     # camera-motion and overlap checks need geometric inliers: under --filter none run MAGSAC just for them

@@ -42,6 +42,10 @@ def validate(conf: BuildConf) -> BuildConf:
     name = resolve(conf.unit.matcher.name)
     if conf.unit.filter.name not in FILTERS:
         raise BuildError(f"unknown filter {conf.unit.filter.name!r}; known: {', '.join(sorted(FILTERS))}")
+    if conf.unit.filter.name == "pruner":
+        ck = conf.unit.filter.checkpoint
+        if not ck or not Path(ck).is_file():
+            raise BuildError(f"--filter pruner needs --checkpoint pointing at a fine-tuned pruner (got {ck!r})")
     if conf.unit_pairs < 1:
         raise BuildError("--unit-pairs must be >= 1")
     return replace(conf, unit=replace(conf.unit, matcher=replace(conf.unit.matcher, name=name)))

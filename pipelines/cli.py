@@ -31,7 +31,9 @@ def build(
     source: Annotated[list[str], typer.Option("--source", "-s", help="video file, folder, glob, or synthetic:NAME (repeatable)")],
     out: Annotated[Path, typer.Option("--out", "-o", help="dataset folder")],
     matcher: Annotated[str, typer.Option(help="sift-nn | sift-ratio | sift-mutual")] = "sift-nn",
-    filter: Annotated[str, typer.Option("--filter", help="none | ransac")] = "ransac",
+    filter: Annotated[str, typer.Option("--filter", help="none | ransac | pruner")] = "ransac",
+    checkpoint: Annotated[Optional[Path], typer.Option(help="--filter pruner: fine-tuned pruner checkpoint")] = None,
+    pruner_th: Annotated[float, typer.Option(help="--filter pruner: epipolar distance threshold")] = 1e-4,
     workers: Annotated[Optional[int], typer.Option(help="processes (default: CPU count)")] = None,
     seed: Annotated[int, typer.Option()] = 0,
     pairs: Annotated[str, typer.Option(help="sequential | exhaustive")] = "sequential",
@@ -58,7 +60,9 @@ def build(
     from dcorr.datagen.worker import UnitConf
     from dcorr.pipelines.build import BuildConf, BuildError, main
 
-    uconf = UnitConf(MatcherConf(name=matcher, num_corr=num_corr), FilterConf(name=filter, threshold_px=ransac_px),
+    uconf = UnitConf(MatcherConf(name=matcher, num_corr=num_corr), FilterConf(name=filter, threshold_px=ransac_px,
+                                                                checkpoint=str(checkpoint.resolve()) if checkpoint else None,
+                                                                pruner_th=pruner_th),
                      resize=resize, min_motion_px=min_motion, min_matches=min_matches, seed=seed,
                      shard_maxcount=shard_maxcount, shard_maxsize=shard_maxsize)
     conf = BuildConf(tuple(source), uconf, PairConf(pairs, stride, _ints(gaps), max_pairs), unit_pairs, domain)
@@ -84,6 +88,135 @@ def verify(root: Annotated[Path, typer.Argument(help="dataset folder")]):
         typer.echo(p)
     typer.echo("ok" if not problems else f"{len(problems)} problem(s)")
     raise typer.Exit(1 if problems else 0)
+
+
+def _loader(shards, mode, n, batch, workers, seed, resampled, epoch_batches, strict, min_kept=64):
+    from dcorr.model.data import LoaderConf
+
+    return LoaderConf(shards=tuple(shards), mode=mode, n=n, batch=batch, workers=workers, seed=seed,
+                      resampled=resampled, epoch_batches=epoch_batches, strict=strict, min_kept=min_kept)
+
+
+def _run_training(conf, quiet: bool) -> None:
+    from dcorr.model.train import train
+
+    try:
+        last = train(conf, quiet=quiet)
+    except (FileNotFoundError, FileExistsError, ValueError, RuntimeError) as e:
+        _fail(str(e))
+    typer.echo(f"checkpoint: {last}")
+
+
+Shards = Annotated[list[str], typer.Option("--shards", help="shard paths, globs, dataset folders or pipe:/URLs (repeatable)")]
+
+
+@app.command()
+def pretrain(
+    shards: Shards,
+    out: Annotated[Path, typer.Option(help="run folder")],
+    encoder: Annotated[str, typer.Option(help="corrformer-small | corrformer-base | clnet")] = "corrformer-small",
+    mask_ratio: Annotated[float, typer.Option()] = 0.6,
+    block_mask: Annotated[bool, typer.Option(help="block instead of random masking")] = False,
+    no_dist_loss: Annotated[bool, typer.Option(help="ablation: drop the distribution loss")] = False,
+    shuffle_prompts: Annotated[bool, typer.Option(help="ablation: shuffled prompts")] = False,
+    no_prompt_noise: Annotated[bool, typer.Option(help="ablation: prompts without mask noise")] = False,
+    channels: Annotated[int, typer.Option()] = 128,
+    steps: Annotated[int, typer.Option()] = 1000,
+    batch: Annotated[int, typer.Option()] = 64,
+    lr: Annotated[float, typer.Option()] = 1e-3,
+    warmup: Annotated[int, typer.Option(help="warm-up steps")] = 100,
+    num_kept: Annotated[int, typer.Option(help="M: kept correspondences per sample (sampled / repeated)")] = 512,
+    min_kept: Annotated[int, typer.Option(help="skip pairs with fewer kept matches")] = 64,
+    workers: Annotated[int, typer.Option(help="loader processes")] = 0,
+    epoch_batches: Annotated[int, typer.Option(help="batches per epoch (resampled shards)")] = 1000,
+    no_resample: Annotated[bool, typer.Option(help="read each shard once per epoch instead of resampling")] = False,
+    save_every: Annotated[int, typer.Option()] = 500,
+    seed: Annotated[int, typer.Option()] = 0,
+    device: Annotated[str, typer.Option(help="auto | cpu | cuda")] = "auto",
+    resume: Annotated[bool, typer.Option(help="continue RUN/last.ckpt")] = False,
+    strict: Annotated[bool, typer.Option(help="a corrupt shard is fatal")] = False,
+    quiet: Annotated[bool, typer.Option()] = False,
+):
+    """Pre-train an encoder with CorrMAE (masked inlier reconstruction) on the kept matches of shards."""
+    from dcorr.model.corrmae import CorrMAEConf
+    from dcorr.model.train import TrainConf
+
+    mae = CorrMAEConf(encoder=encoder, channels=channels, mask_ratio=mask_ratio, block_mask=block_mask,
+                      use_dist=not no_dist_loss, shuffle_prompts=shuffle_prompts, prompt_noise=not no_prompt_noise)
+    conf = TrainConf(kind="pretrain", out=str(out), mae=mae, steps=steps, lr=lr, warmup=warmup, save_every=save_every,
+                     seed=seed, device=device, resume=resume,
+                     loader=_loader(shards, "pretrain", num_kept, batch, workers, seed, not no_resample, epoch_batches,
+                                    strict, min_kept))
+    _run_training(conf, quiet)
+
+
+@app.command()
+def finetune(
+    shards: Shards,
+    out: Annotated[Path, typer.Option(help="run folder")],
+    init: Annotated[Optional[Path], typer.Option(help="CorrMAE checkpoint (RUN/last.ckpt); none = from scratch")] = None,
+    encoder: Annotated[str, typer.Option()] = "corrformer-small",
+    channels: Annotated[int, typer.Option()] = 128,
+    steps: Annotated[int, typer.Option()] = 1000,
+    batch: Annotated[int, typer.Option()] = 32,
+    lr: Annotated[float, typer.Option(help="at batch 32; scaled linearly")] = 1e-3,
+    num_corr: Annotated[int, typer.Option(help="N: putative correspondences per sample")] = 2000,
+    ess_start: Annotated[int, typer.Option(help="step at which the essential loss switches on")] = 20000,
+    ess_beta: Annotated[float, typer.Option()] = 0.5,
+    workers: Annotated[int, typer.Option()] = 0,
+    epoch_batches: Annotated[int, typer.Option()] = 1000,
+    no_resample: Annotated[bool, typer.Option()] = False,
+    save_every: Annotated[int, typer.Option()] = 500,
+    seed: Annotated[int, typer.Option()] = 0,
+    device: Annotated[str, typer.Option()] = "auto",
+    resume: Annotated[bool, typer.Option()] = False,
+    strict: Annotated[bool, typer.Option()] = False,
+    quiet: Annotated[bool, typer.Option()] = False,
+):
+    """Fine-tune the iterative pruner on GT-labelled shards (optionally from a CorrMAE checkpoint)."""
+    from dcorr.model.pruner import PrunerConf
+    from dcorr.model.train import TrainConf
+
+    if init is not None and not init.exists():
+        _fail(f"--init {init}: no such checkpoint")
+    conf = TrainConf(kind="finetune", out=str(out), pruner=PrunerConf(encoder=encoder, channels=channels),
+                     steps=steps, lr=lr, ess_start=ess_start, ess_beta=ess_beta, init=str(init) if init else None,
+                     save_every=save_every, seed=seed, device=device, resume=resume,
+                     loader=_loader(shards, "finetune", num_corr, batch, workers, seed, not no_resample, epoch_batches, strict))
+    _run_training(conf, quiet)
+
+
+@app.command(name="eval")
+def eval_cmd(
+    shards: Shards,
+    checkpoint: Annotated[Path, typer.Option(help="fine-tuned pruner checkpoint")],
+    as_json: Annotated[bool, typer.Option("--json", help="print JSON")] = False,
+    device: Annotated[str, typer.Option()] = "auto",
+    strict: Annotated[bool, typer.Option()] = False,
+):
+    """Pose AUC@5/10/20 (DLT and RANSAC), P/R/F1 per source and overall."""
+    from dcorr.model.evaluate import evaluate
+
+    if not checkpoint.exists():
+        _fail(f"--checkpoint {checkpoint}: no such file")
+    try:
+        rep = evaluate(str(checkpoint), tuple(shards), device, strict)
+    except (FileNotFoundError, ValueError, RuntimeError) as e:
+        _fail(str(e))
+    if as_json:
+        typer.echo(json.dumps(rep, indent=2, sort_keys=True))
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    tab = Table(title=f"eval {checkpoint}")
+    cols = ["n_pairs", "auc5", "auc10", "auc20", "auc5_ransac", "auc10_ransac", "auc20_ransac", "precision", "recall", "f1"]
+    tab.add_column("source")
+    for c in cols:
+        tab.add_column(c, justify="right")
+    for src, r in [*rep["per_source"].items(), ("overall", rep["overall"])]:
+        tab.add_row(src, *[f"{r[c]:.3f}" if isinstance(r[c], float) else str(r[c]) for c in cols])
+    Console().print(tab)
 
 
 def main() -> None:  # python -m dcorr.pipelines.cli

@@ -7,7 +7,7 @@ from typing import Callable
 
 import numpy as np
 
-from . import ransac
+from . import pruner, ransac
 
 
 @dataclass(frozen=True)
@@ -16,7 +16,8 @@ class FilterConf:
     threshold_px: float = 1.0  # at 3 px MAGSAC keeps near misses
     confidence: float = 0.999
     max_iters: int = 10000
-    checkpoint: str | None = None  # pruner filter (trainer issue)
+    checkpoint: str | None = None  # pruner filter: a fine-tuned dcorr checkpoint
+    pruner_th: float = 1e-4  # pruner filter: keep if the symmetric epipolar distance under Ê is below
 
 
 @dataclass
@@ -28,17 +29,19 @@ class FilterResult:
     info: dict = field(default_factory=dict)
 
 
-def no_filter(corr: np.ndarray, K1, K2, conf: FilterConf, seed: int) -> FilterResult:
+def no_filter(corr: np.ndarray, K1, K2, conf: FilterConf, seed: int, sizes=None) -> FilterResult:
     return FilterResult(kept=np.ones(len(corr), bool))
 
 
 FILTERS: dict[str, Callable[..., FilterResult]] = {
     "none": no_filter,
     "ransac": ransac.ransac_filter,
+    "pruner": pruner.pruner_filter,
 }
 
 
-def run_filter(corr, K1, K2, conf: FilterConf, seed: int) -> FilterResult:
+def run_filter(corr, K1, K2, conf: FilterConf, seed: int, sizes=None) -> FilterResult:
+    """sizes: ((w1, h1), (w2, h2)) original image sizes (the pruner normalises by them without K)."""
     if conf.name not in FILTERS:
         raise ValueError(f"unknown filter {conf.name!r}; known: {', '.join(sorted(FILTERS))}")
-    return FILTERS[conf.name](corr, K1, K2, conf, seed)
+    return FILTERS[conf.name](corr, K1, K2, conf, seed, sizes=sizes)

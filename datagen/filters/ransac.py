@@ -12,7 +12,7 @@ def normalise(pts: np.ndarray, K: np.ndarray) -> np.ndarray:
     return ((pts - K[:2, 2]) / np.array([K[0, 0], K[1, 1]])).astype(np.float64)
 
 
-def ransac_filter(corr: np.ndarray, K1, K2, conf, seed: int):
+def ransac_filter(corr: np.ndarray, K1, K2, conf, seed: int, sizes=None):
     from . import FilterResult
 
     n = len(corr)

@@ -1,0 +1,193 @@
+"""The trainer on shards built from the synthetic source: pre-training learns, fine-tuning from it
+beats an untrained pruner on held-back pairs, eval reports every key, resume is exact, DDP splits
+shards, corrupt shards are skipped and counted."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from dcorr.model.data import LoaderConf, make_pipeline
+from dcorr.model.train import TrainConf, load_checkpoint, train
+from dcorr.model.corrmae import CorrMAEConf
+from dcorr.model.pruner import PrunerConf
+from helpers import dcorr
+
+SMALL = ["--stride", "5", "--gaps", "5,10,20", "--quiet", "--workers", "2"]
+
+
+@pytest.fixture(scope="module")
+def shards(tmp_path_factory) -> dict[str, Path]:
+    root = tmp_path_factory.mktemp("train")
+    out = {}
+    for name, seed in (("train", 0), ("held", 7)):
+        out[name] = root / name
+        dcorr("build", "--source", "synthetic:small", "--out", str(out[name]), "--seed", str(seed),
+              "--unit-pairs", "8", *SMALL)
+    return out
+
+
+def losses(run: Path) -> list[dict]:
+    return [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_loader_batches_are_normalised_with_labels(shards):
+    pipe = make_pipeline(LoaderConf(shards=(str(shards["train"]),), mode="finetune", n=512, batch=4, seed=0))
+    b = next(iter(pipe))
+    assert b["corr"].shape == (4, 512, 4) and b["gt_err"].shape == (4, 512) and b["virt"].shape == (4, 400, 4)
+    assert b["corr"].abs().max() < 2.0  # K⁻¹-normalised, not pixels
+    # the virtual correspondences lie exactly on the GT geometry
+    from dcorr.model.data import skew, sym_epi_np
+
+    E = skew(b["t"][0].double().numpy()) @ b["R"][0].double().numpy()
+    assert sym_epi_np(b["virt"][0].double().numpy(), E / np.linalg.norm(E)).max() < 1e-10
+    # labels agree with the putative coordinates under the GT pose
+    d = sym_epi_np(b["corr"][0].double().numpy(), E / np.linalg.norm(b["t"][0].double().numpy()))
+    np.testing.assert_allclose(d, b["gt_err"][0].double().numpy(), rtol=1e-3, atol=1e-7)
+
+
+def test_pretrain_lowers_reconstruction_loss(shards, tmp_path):
+    run = tmp_path / "pre"
+    dcorr("pretrain", "--shards", str(shards["train"]), "--out", str(run), "--steps", "80", "--batch", "8",
+          "--num-kept", "128", "--channels", "32", "--warmup", "5", "--lr", "2e-3", "--quiet")
+    rec = [r["rec_a"] + r["rec_b"] for r in losses(run)]
+    first, last = np.mean(rec[:8]), np.mean(rec[-8:])
+    print(f"pretrain reconstruction {first:.4f} → {last:.4f}")
+    assert len(rec) == 80 and last < 0.5 * first
+    ck = load_checkpoint(run / "last.ckpt")
+    assert ck["step"] == 80 and ck["kind"] == "pretrain" and ck["dcorr_version"]
+
+
+@pytest.fixture(scope="module")
+def finetuned(shards, tmp_path_factory) -> Path:
+    """CorrMAE 40 steps → pruner fine-tuned 150 steps from it (C = 32, N = 512)."""
+    root = tmp_path_factory.mktemp("ft")
+    pre = root / "pre"
+    dcorr("pretrain", "--shards", str(shards["train"]), "--out", str(pre), "--steps", "40", "--batch", "8",
+          "--num-kept", "128", "--channels", "32", "--warmup", "5", "--quiet")
+    common = ["--shards", str(shards["train"]), "--channels", "32", "--batch", "8", "--num-corr", "512",
+              "--ess-start", "60", "--lr", "3e-3", "--quiet"]
+    dcorr("finetune", *common, "--out", str(root / "ft"), "--init", str(pre / "last.ckpt"), "--steps", "150")
+    dcorr("finetune", *common, "--out", str(root / "raw"), "--steps", "1")  # ~untrained reference
+    return root
+
+
+def test_finetune_from_pretrained_beats_untrained_and_eval_json(shards, finetuned):
+    tmp_path = finetuned
+    rep = {}
+    for name in ("ft", "raw"):
+        p = dcorr("eval", "--shards", str(shards["held"]), "--checkpoint", str(tmp_path / name / "last.ckpt"), "--json")
+        rep[name] = json.loads(p.stdout)
+    keys = {"n_pairs", "auc5", "auc10", "auc20", "auc5_ransac", "auc10_ransac", "auc20_ransac", "oanet_map5",
+            "oanet_map10", "oanet_map20", "precision", "recall", "f1"}
+    assert keys <= set(rep["ft"]["overall"]) and rep["ft"]["per_source"]
+    ft, raw = rep["ft"]["overall"], rep["raw"]["overall"]
+    print("fine-tuned", {k: round(ft[k], 3) for k in ("auc5", "auc20", "auc20_ransac", "f1")},
+          "untrained", {k: round(raw[k], 3) for k in ("auc5", "auc20", "auc20_ransac", "f1")})
+    assert ft["n_pairs"] == raw["n_pairs"] > 10
+    assert ft["auc20"] > raw["auc20"] + 0.15
+    assert ft["f1"] > raw["f1"] + 0.2
+
+
+def test_resume_is_exact(shards, tmp_path):
+    base = dict(kind="pretrain", mae=CorrMAEConf(channels=16), steps=12, lr=1e-3, warmup=2, save_every=100,
+                loader=LoaderConf(shards=(str(shards["train"]),), mode="pretrain", n=64, batch=4, epoch_batches=5))
+    train(TrainConf(out=str(tmp_path / "cont"), **base), quiet=True)
+    train(TrainConf(out=str(tmp_path / "cut"), max_steps_this_run=7, **base), quiet=True)  # "interrupted" at 7
+    assert load_checkpoint(tmp_path / "cut" / "last.ckpt")["step"] == 7
+    with pytest.raises(FileExistsError):
+        train(TrainConf(out=str(tmp_path / "cut"), **base), quiet=True)  # no silent restart over a run
+    train(TrainConf(out=str(tmp_path / "cut"), resume=True, **base), quiet=True)
+    cont, cut = losses(tmp_path / "cont"), losses(tmp_path / "cut")
+    assert [r["step"] for r in cut] == list(range(1, 13)) and load_checkpoint(tmp_path / "cut" / "last.ckpt")["step"] == 12
+    for a, b in zip(cont, cut):
+        assert a["loss"] == pytest.approx(b["loss"], rel=1e-6, abs=1e-9), (a, b)
+
+
+def test_ddp_two_ranks_on_cpu_see_different_shards(shards, tmp_path):
+    run = tmp_path / "ddp"
+    torchrun = Path(sys.executable).with_name("torchrun")
+    cli = Path(sys.executable).with_name("dcorr")
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    p = subprocess.run([str(torchrun), "--nproc_per_node", "2", "--master_port", "29517", str(cli), "pretrain",
+                        "--shards", str(shards["train"]), "--out", str(run), "--steps", "3", "--batch", "2", "--num-kept", "64",
+                        "--channels", "16", "--no-resample", "--quiet", "--device", "cpu"],
+                       capture_output=True, text=True, env=env, timeout=300)
+    assert p.returncode == 0, p.stderr[-3000:]
+    r0 = set(json.loads((run / "shards_seen.json").read_text()))
+    r1 = set(json.loads((run / "shards_seen.rank1.json").read_text()))
+    assert r0 and r1 and not (r0 & r1)
+    assert load_checkpoint(run / "last.ckpt")["step"] == 3
+
+
+def test_too_few_shards_for_ranks_and_workers_is_a_clear_error(shards):
+    conf = LoaderConf(shards=(str(shards["train"]),), resampled=False, workers=64)
+    with pytest.raises(ValueError, match="some would get no data"):
+        make_pipeline(conf)
+
+
+def test_corrupt_shard_is_skipped_and_counted_or_fatal_when_strict(shards, tmp_path):
+    src = sorted((shards["train"] / "shards").glob("*.tar"))
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    for p in src[:2]:
+        shutil.copy(p, bad / p.name)
+    data = src[2].read_bytes()
+    (bad / "zz-truncated.tar").write_bytes(data[: len(data) // 2 + 100])
+    from dcorr.manifests.verify import shard_keys
+
+    conf = LoaderConf(shards=(str(bad / "*.tar"),), mode="pretrain", n=32, batch=1, resampled=False, shuffle=0,
+                      min_kept=0)
+    pipe = make_pipeline(conf)
+    with pytest.warns(UserWarning, match="skipping"):
+        n = sum(1 for _ in pipe)
+    good = sum(len(shard_keys(p)) for p in src[:2])
+    total = good + len(shard_keys(src[2]))
+    assert good <= n < total and len(pipe.dcorr_handler.skipped) >= 1
+    with pytest.raises(Exception):
+        list(make_pipeline(LoaderConf(shards=(str(bad / "*.tar"),), mode="pretrain", n=32, batch=1,
+                                      resampled=False, shuffle=0, strict=True, min_kept=0)))
+
+
+def test_decoder_refuses_pickle_members(tmp_path):
+    import io
+    import pickle
+
+    import webdataset as wds
+
+    from dcorr.model.data import decode
+
+    with wds.TarWriter(str(tmp_path / "evil.tar")) as w:
+        w.write({"__key__": "k", "meta.json": b"{}", "payload.pyd": pickle.dumps({"x": 1})})
+    sample = next(iter(wds.WebDataset(str(tmp_path / "evil.tar"), shardshuffle=False)))
+    with pytest.raises(ValueError, match="only .npy and .json"):
+        decode(sample)
+    buf = io.BytesIO()
+    np.save(buf, np.array([{"a": 1}], dtype=object), allow_pickle=True)
+    with pytest.raises(ValueError):
+        decode({"__key__": "k", "corr.npy": buf.getvalue()})
+
+
+def test_pruner_as_build_filter(finetuned, tmp_path):
+    ft = finetuned / "ft"
+    out = tmp_path / "boot"
+    dcorr("build", "--source", "synthetic:small", "--out", str(out), "--filter", "pruner", "--checkpoint",
+          str(ft / "last.ckpt"), "--max-pairs", "6", *SMALL)
+    import pyarrow.dataset as ds
+
+    rows = ds.dataset(str(out / "manifests")).to_table().to_pylist()
+    assert len(rows) == 6 and all(r["filter"] == "pruner" for r in rows)
+    ok = [r for r in rows if r["status"] == "ok"]
+    assert len(ok) >= 4 and all(0 <= r["outlier_ratio_est"] <= 1 for r in ok)
+    prec = np.mean([r["kept_precision_gt"] for r in ok])
+    print(f"bootstrap pruner filter: kept precision vs GT {prec:.3f}")
+    assert prec > 0.8
+    p = dcorr("build", "--source", "synthetic:small", "--out", str(tmp_path / "x"), "--filter", "pruner", check=False)
+    assert p.returncode == 2 and "--checkpoint" in p.stderr
