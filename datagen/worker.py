@@ -105,7 +105,7 @@ def process_pair(matcher, conf: UnitConf, unit: Unit, key: str, f0, f1, feats0, 
             "frames": [_frame_meta(f0), _frame_meta(f1)], "matcher": asdict(conf.matcher),
             "filter": asdict(conf.filter), "filter_model": None if res.model is None else res.model.tolist(),
             "filter_model_kind": res.model_kind, "resize_long_side": conf.resize, "normalisation": norm,
-            "gt": {**geo, "label_kind": labels.kind if labels else None}}
+            "gt": {**geo, "label_kind": labels.kind if labels else None}, "seed": conf.seed}
     return {**row, "status": "ok"}, encode_sample(key, arrays, meta)
 
 

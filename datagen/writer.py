@@ -18,7 +18,8 @@ import webdataset as wds
 
 from dcorr.manifests.schema import table
 
-TAR_MTIME = 0.0  # fixed so the same input and seed give byte-identical tars
+TAR_MTIME = 0  # fixed so the same input and seed give byte-identical tars; an int: a float mtime
+# makes tarfile add a PAX header to every member, which doubles the cost of reading the shards
 
 
 def npy_bytes(a: np.ndarray) -> bytes:

@@ -90,6 +90,69 @@ def verify(root: Annotated[Path, typer.Argument(help="dataset folder")]):
     raise typer.Exit(1 if problems else 0)
 
 
+@app.command()
+def stats(
+    roots: Annotated[list[Path], typer.Argument(help="dataset folder(s)")],
+    by: Annotated[str, typer.Option(help="comma-separated manifest columns, e.g. matcher,source")] = "matcher",
+    as_json: Annotated[bool, typer.Option("--json", help="print JSON (stable keys)")] = False,
+    plot: Annotated[Optional[Path], typer.Option(help="write a PNG of outlier-ratio histograms")] = None,
+):
+    """What datasets hold, from the manifests: pairs by status, counts, outlier ratios (est. and GT)."""
+    from dcorr.manifests import stats as st
+
+    try:
+        tab = st.load(roots)
+        rep = st.compute(tab, [b for b in by.split(",") if b])
+    except (FileNotFoundError, ValueError) as e:
+        _fail(str(e))
+    if plot:
+        st.plot(tab, plot)
+    if as_json:
+        typer.echo(json.dumps(rep, indent=2, sort_keys=True))
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    def f(d, k="mean", fmt="{:.3f}"):
+        return "-" if not d or d.get(k) is None else fmt.format(d[k])
+
+    tab_ = Table(title=f"dcorr stats — {', '.join(map(str, roots))}")
+    for c in ["group", "attempted", "ok", "skipped", "corr.", "putative μ", "kept μ", "outl. est μ/med",
+              "outl. GT μ/med", "kept P/R (GT)", ">90 %"]:
+        tab_.add_column(c, justify="left" if c in ("group", "skipped") else "right")
+    for g in [*rep["groups"], {**rep["overall"], "key": {"": "overall"}}]:
+        key = ", ".join(str(v) for v in g["key"].values()) or "overall"
+        sk = ", ".join(f"{k} {v}" for k, v in sorted(g["skipped"].items())) or "-"
+        pr = ("-" if g["kept_precision_gt"] is None else
+              f"{g['kept_precision_gt']:.3f}/{g['kept_recall_gt'] if g['kept_recall_gt'] is not None else float('nan'):.3f}")
+        tab_.add_row(key, str(g["pairs_attempted"]), str(g["pairs_ok"]), sk, str(g["correspondences"]),
+                     f(g["n_putative"], fmt="{:.0f}"), f(g["n_kept"], fmt="{:.0f}"),
+                     f"{f(g['outlier_ratio_est'])}/{f(g['outlier_ratio_est'], 'median')}",
+                     f"{f(g['outlier_ratio_gt'])}/{f(g['outlier_ratio_gt'], 'median')}", pr,
+                     "-" if g["share_over_90"] is None else f"{g['share_over_90']:.1%}")
+    Console(width=200).print(tab_)
+    if plot:
+        typer.echo(f"plot: {plot}")
+
+
+@app.command()
+def show(
+    root: Annotated[Path, typer.Argument(help="dataset folder")],
+    key: Annotated[str, typer.Argument(help="pair key (see the manifests)")],
+    out: Annotated[Optional[Path], typer.Option(help="PNG to write (default KEY.png)")] = None,
+):
+    """Draw a pair's correspondences: kept green / rejected red, or true green / false red under GT."""
+    from dcorr.pipelines.show import render
+
+    try:
+        res = render(root, key, out or Path(f"{key}.png"))
+    except (KeyError, FileNotFoundError) as e:
+        _fail(str(e).strip("'\""))
+    typer.echo(f"{res['path']}: {res['size'][0]}×{res['size'][1]}, {res['n_drawn']} matches "
+               f"({'true/false under GT' if res['mode'] == 'gt' else 'kept/rejected'})"
+               + ("" if res["images_found"] else "; source images not found: drawn on blank canvases"))
+
+
 def _loader(shards, mode, n, batch, workers, seed, resampled, epoch_batches, strict, min_kept=64):
     from dcorr.model.data import LoaderConf
 
