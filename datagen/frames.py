@@ -16,7 +16,10 @@ class Frame:
     orig_size: (width, height) of the original image; correspondences are stored in these pixels.
     K: (3, 3) float64 intrinsics of the *original* image, or None.
     pose: (4, 4) float64 world-to-camera [R | t], or None.
-    depth: (H, W) float32 z-depth at original resolution, NaN where unknown, or None.
+    depth: (Hd, Wd) float32 z-depth in metres, NaN where unknown, or None; registered to the image
+        (same size) unless depth_K gives the depth camera's own intrinsics (same pose).
+    dist: OpenCV distortion coefficients (k1, k2, p1, p2[, k3]) of the original image, or None.
+    disparity: (H, W) float32 left-image disparity of a rectified pair (x2 = x1 − d), NaN unknown.
     """
 
     index: int
@@ -28,6 +31,9 @@ class Frame:
     K: np.ndarray | None = None
     pose: np.ndarray | None = None
     depth: np.ndarray | None = None
+    depth_K: np.ndarray | None = None
+    dist: np.ndarray | None = None
+    disparity: np.ndarray | None = None
     extra: dict = field(default_factory=dict)
 
     @property

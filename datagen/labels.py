@@ -4,6 +4,9 @@
 - reprojection: pixel error after lifting with depth and projecting into the other view, with an
   occlusion check; NaN where depth is unknown (unlabelled, never an outlier), +inf when occluded
 - homography: transfer error in pixels (planar scenes)
+- disparity: rectified pairs with a left disparity map d: error = |(x1 − d, y1) − (x2, y2)| in pixels,
+  NaN where d is unknown
+Keypoints are undistorted first wherever distortion coefficients are known.
 """
 from __future__ import annotations
 
@@ -31,8 +34,24 @@ def essential(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     return skew(t / np.linalg.norm(t)) @ R
 
 
-def to_normalised(pts: np.ndarray, K: np.ndarray) -> np.ndarray:
-    return (pts.astype(np.float64) - K[:2, 2]) / np.array([K[0, 0], K[1, 1]])
+def to_normalised(pts: np.ndarray, K: np.ndarray, dist: np.ndarray | None = None) -> np.ndarray:
+    """Pixels → normalised camera coordinates (undistorted when `dist` is given)."""
+    pts = pts.astype(np.float64)
+    if dist is not None and np.any(dist):
+        import cv2
+
+        return cv2.undistortPoints(pts.reshape(-1, 1, 2), K, dist).reshape(-1, 2)
+    return (pts - K[:2, 2]) / np.array([K[0, 0], K[1, 1]])
+
+
+def distort(xn: np.ndarray, K: np.ndarray, dist: np.ndarray | None) -> np.ndarray:
+    """Normalised (ideal) coordinates → pixels of the real (distorted) camera."""
+    if dist is None or not np.any(dist):
+        return xn * np.array([K[0, 0], K[1, 1]]) + K[:2, 2]
+    import cv2
+
+    pts = np.c_[xn, np.ones(len(xn))].reshape(-1, 1, 3)
+    return cv2.projectPoints(pts, np.zeros(3), np.zeros(3), K, dist)[0].reshape(-1, 2)
 
 
 def sym_epipolar(x1: np.ndarray, x2: np.ndarray, E: np.ndarray) -> np.ndarray:
@@ -45,8 +64,8 @@ def sym_epipolar(x1: np.ndarray, x2: np.ndarray, E: np.ndarray) -> np.ndarray:
     return num * (1.0 / (Ex1[:, 0] ** 2 + Ex1[:, 1] ** 2 + 1e-15) + 1.0 / (Etx2[:, 0] ** 2 + Etx2[:, 1] ** 2 + 1e-15))
 
 
-def epipolar_error(corr: np.ndarray, K1, K2, R, t) -> np.ndarray:
-    return sym_epipolar(to_normalised(corr[:, :2], K1), to_normalised(corr[:, 2:], K2), essential(R, t))
+def epipolar_error(corr: np.ndarray, K1, K2, R, t, dist1=None, dist2=None) -> np.ndarray:
+    return sym_epipolar(to_normalised(corr[:, :2], K1, dist1), to_normalised(corr[:, 2:], K2, dist2), essential(R, t))
 
 
 def sample_depth(depth: np.ndarray, pts: np.ndarray, rel_tol: float = 0.03) -> np.ndarray:
@@ -70,24 +89,32 @@ def sample_depth(depth: np.ndarray, pts: np.ndarray, rel_tol: float = 0.03) -> n
     return out
 
 
-def project_with_depth(pts, depth_vals, K1, K2, R, t):
-    """Lift pixels of view 1 with z-depth, move to view 2, project. Returns (pixels (N, 2), z in view 2)."""
-    x = to_normalised(pts, K1)
-    X1 = np.concatenate([x, np.ones((len(x), 1))], 1) * depth_vals[:, None]
-    X2 = X1 @ R.T + t
+def _depth_px(pts: np.ndarray, K: np.ndarray, dist, depth_K) -> np.ndarray:
+    """Where image pixels fall in the depth map: the same pixels, or via the depth camera's K."""
+    if depth_K is None:
+        return pts
+    return to_normalised(pts, K, dist) * np.array([depth_K[0, 0], depth_K[1, 1]]) + depth_K[:2, 2]
+
+
+def _one_way(p1, p2, v1, v2, R, t, occ_tol):
+    """v = (K, dist, depth, depth_K) of each view. Error in ideal (undistorted) pixels of view 2."""
+    K1, d1, D1, DK1 = v1
+    K2, d2, D2, DK2 = v2
+    z1 = sample_depth(D1, _depth_px(p1, K1, d1, DK1))
+    x = to_normalised(p1, K1, d1)
+    X2 = (np.c_[x, np.ones(len(x))] * z1[:, None]) @ R.T + t
     with np.errstate(divide="ignore", invalid="ignore"):
-        uv = X2[:, :2] / X2[:, 2:3]
-    return uv * np.array([K2[0, 0], K2[1, 1]]) + K2[:2, 2], X2[:, 2]
-
-
-def _one_way(p1, p2, depth1, depth2, K1, K2, R, t, occ_tol):
-    z1 = sample_depth(depth1, p1)
-    proj, z2 = project_with_depth(p1, z1, K1, K2, R, t)
-    err = np.linalg.norm(proj - p2, axis=1)
-    H, W = depth2.shape
+        xn2 = X2[:, :2] / X2[:, 2:3]
+    z2 = X2[:, 2]
+    f2 = np.array([K2[0, 0], K2[1, 1]])
+    err = np.linalg.norm((xn2 - to_normalised(p2, K2, d2)) * f2, axis=1)
+    proj = distort(np.where(np.isfinite(xn2), xn2, 1e6), K2, d2)  # where the point lands in the real image 2
+    Hd, Wd = D2.shape
     with np.errstate(invalid="ignore"):
-        outside = (z2 <= 0) | (proj[:, 0] < -0.5) | (proj[:, 0] > W - 0.5) | (proj[:, 1] < -0.5) | (proj[:, 1] > H - 0.5)
-    seen = sample_depth(depth2, np.where(np.isfinite(proj), proj, -10))
+        dpx = _depth_px(proj, K2, d2, DK2) if DK2 is not None else proj
+        outside = (z2 <= 0) | ~np.isfinite(dpx).all(1) | (dpx[:, 0] < -0.5) | (dpx[:, 0] > Wd - 0.5) | \
+            (dpx[:, 1] < -0.5) | (dpx[:, 1] > Hd - 0.5)
+    seen = sample_depth(D2, np.where(np.isfinite(dpx), dpx, -10))
     with np.errstate(invalid="ignore"):
         occluded = z2 > seen * (1 + occ_tol)
     err = np.where(outside | occluded, np.inf, err)
@@ -97,13 +124,21 @@ def _one_way(p1, p2, depth1, depth2, K1, K2, R, t, occ_tol):
     return err
 
 
-def reprojection_error(corr, K1, K2, R, t, depth1, depth2, occ_tol: float = 0.03) -> np.ndarray:
+def reprojection_error(corr, K1, K2, R, t, depth1, depth2, occ_tol: float = 0.03, dist1=None, dist2=None,
+                       depth_K1=None, depth_K2=None) -> np.ndarray:
     """max of the 1→2 and 2→1 reprojection errors where both are labelled, else whichever is.
     +inf = the true point is occluded or out of view in the other image (the match must be wrong)."""
-    e12 = _one_way(corr[:, :2], corr[:, 2:], depth1, depth2, K1, K2, R, t, occ_tol)
+    v1, v2 = (K1, dist1, depth1, depth_K1), (K2, dist2, depth2, depth_K2)
+    e12 = _one_way(corr[:, :2], corr[:, 2:], v1, v2, R, t, occ_tol)
     Rb = R.T
-    e21 = _one_way(corr[:, 2:], corr[:, :2], depth2, depth1, K2, K1, Rb, -Rb @ t, occ_tol)
+    e21 = _one_way(corr[:, 2:], corr[:, :2], v2, v1, Rb, -Rb @ t, occ_tol)
     return np.where(np.isnan(e12), e21, np.where(np.isnan(e21), e12, np.maximum(e12, e21))).astype(np.float64)
+
+
+def disparity_error(corr: np.ndarray, disparity: np.ndarray) -> np.ndarray:
+    """Rectified pair: the right point of left pixel (x, y) is (x − d, y). NaN where d is unknown."""
+    d = sample_depth(disparity, corr[:, :2], rel_tol=np.inf)
+    return np.hypot(corr[:, 2] - (corr[:, 0] - d), corr[:, 3] - corr[:, 1])
 
 
 def homography_error(corr: np.ndarray, H: np.ndarray) -> np.ndarray:
@@ -122,15 +157,20 @@ class Labels:
 
 
 def label_pair(corr, f0, f1) -> tuple[Labels | None, dict]:
-    """Labels from what both frames know (pose, depth). Returns (labels or None, geometry for meta)."""
+    """Labels from what both frames know. Returns (labels or None, geometry for meta)."""
+    if f0.disparity is not None:
+        err = disparity_error(corr, f0.disparity)
+        lab = ~np.isnan(err)
+        return Labels("disparity", err, lab & (err < REPROJ_TH_PX), lab, None), {}
     if f0.pose is None or f1.pose is None or f0.K is None or f1.K is None:
         return None, {}
     R, t = relative_pose(f0.pose, f1.pose)
     geo = {"R": R.tolist(), "t": t.tolist()}
     tn = np.linalg.norm(t)
-    epi = epipolar_error(corr, f0.K, f1.K, R, t) if tn > 1e-5 else None
+    epi = epipolar_error(corr, f0.K, f1.K, R, t, f0.dist, f1.dist) if tn > 1e-5 else None
     if f0.depth is not None and f1.depth is not None:
-        err = reprojection_error(corr, f0.K, f1.K, R, t, f0.depth, f1.depth)
+        err = reprojection_error(corr, f0.K, f1.K, R, t, f0.depth, f1.depth, dist1=f0.dist, dist2=f1.dist,
+                                 depth_K1=f0.depth_K, depth_K2=f1.depth_K)
         labelled = ~np.isnan(err)
         return Labels("reprojection", err, labelled & (err < REPROJ_TH_PX), labelled, epi), geo
     if epi is None:  # pure rotation: the epipolar label is undefined

@@ -12,6 +12,7 @@ class PairConf:
     stride: int | None = None  # None: 10 frames at <= 30 fps, 20 above (GIM); 1 for image folders
     gaps: tuple[int, ...] | None = None  # None: (10, 20, 40) frames at <= 30 fps, doubled above; (1, 2, 4) images
     max_pairs: int | None = None  # cap, sampled with the seed
+    min_covisible: int = 50  # COLMAP sources: pairs sharing at least this many 3-D points
 
 
 def default_stride_gaps(fps: float | None, conf: PairConf) -> tuple[int, tuple[int, ...]]:

@@ -56,12 +56,13 @@ def _base_row(unit: Unit, conf: UnitConf, key: str, i: int | None, j: int | None
 
 def _frame_meta(f) -> dict:
     return {"index": f.index, "name": f.name, "timestamp": f.timestamp, "size": list(f.orig_size),
-            "scale": f.scale, "K": None if f.K is None else np.asarray(f.K).tolist()}
+            "scale": f.scale, "K": None if f.K is None else np.asarray(f.K).tolist(),
+            "dist": None if f.dist is None else np.asarray(f.dist).tolist(), "gt_note": f.extra.get("gt_note")}
 
 
-def process_pair(matcher, conf: UnitConf, unit: Unit, key: str, f0, f1, feats0, feats1):
-    """Match, filter, label one pair. Returns (row updates, sample or None)."""
-    corr, score = matcher.match(feats0, feats1)
+def process_pair(matched, conf: UnitConf, unit: Unit, key: str, f0, f1):
+    """Filter and label one matched pair (corr, score). Returns (row updates, sample or None)."""
+    corr, score = matched
     n = len(corr)
     row = {"n_putative": n, "width0": f0.orig_size[0], "height0": f0.orig_size[1],
            "width1": f1.orig_size[0], "height1": f1.orig_size[1]}
@@ -99,6 +100,9 @@ def process_pair(matcher, conf: UnitConf, unit: Unit, key: str, f0, f1, feats0, 
                 row["kept_precision_gt"] = float(inlier[kept & lab].mean())
             if inlier.any():
                 row["kept_recall_gt"] = float(kept[inlier].mean())
+    notes = "; ".join(n for n in (f0.extra.get("gt_note"), f1.extra.get("gt_note")) if n)
+    if notes:
+        row["error"] = f"GT limited: {notes}"
     norm = ({"kind": "intrinsics"} if f0.K is not None and f1.K is not None else
             {"kind": "image_size", "rule": "(x - (w-1)/2) / max(w, h)"})
     meta = {"key": key, "source": unit.source.path, "source_kind": unit.source.kind, "domain": unit.domain,
@@ -134,6 +138,38 @@ def run_unit(unit: Unit, conf: UnitConf, out_dir: str, progress=None) -> dict:
     for i, j in pairs:
         by_second.setdefault(j, []).append(i)
     cache: dict[int, tuple] = {}  # frame index → (Frame, features) or error string
+    # Pairs wait in `pending` until a batch is full, so a batched matcher (learned ones on CUDA) sees
+    # several pairs per forward; each entry holds its frames, so evicting them from the cache is safe.
+    on_cuda = getattr(getattr(matcher, "device", None), "type", "cpu") == "cuda"
+    batch = max(1, conf.matcher.batch) if on_cuda and hasattr(matcher, "match_batch") else 1
+    pending: list[tuple] = []
+
+    def flush():
+        ready = [(k, p) for k, p in enumerate(pending) if p[2] is not None]
+        matched: dict[int, object] = {}
+        try:
+            if len(ready) > 1:
+                res = matcher.match_batch([(p[2][1], p[3][1]) for _, p in ready])
+                matched = {k: m for (k, _), m in zip(ready, res)}
+        except Exception as e:  # noqa: BLE001 - fall back to one pair at a time, which records its own error
+            print(f"batched matching failed ({type(e).__name__}: {e}); matching pairs one by one")
+        for k, (key, row, a, b) in enumerate(pending):
+            if a is not None:
+                (f0, x0), (f1, x1) = a, b
+                try:
+                    m = matched[k] if k in matched else matcher.match(x0, x1)
+                    upd, sample = process_pair(m, conf, unit, key, f0, f1)
+                except Exception as e:  # noqa: BLE001 - record, keep going
+                    upd, sample = {"status": "error", "error": f"{type(e).__name__}: {e}"}, None
+                    traceback.print_exc()
+                row.update(upd)
+                if sample is not None:
+                    row["shard"] = writer.write(sample)
+            rows.append(row)
+            if progress is not None:
+                progress(1)
+        pending.clear()
+
     for idx, frame in read_frames(unit.source, needed, conf.resize, conf.seed):
         try:
             cache[idx] = frame if isinstance(frame, str) else (frame, matcher.features(frame))
@@ -145,22 +181,15 @@ def run_unit(unit: Unit, conf: UnitConf, out_dir: str, progress=None) -> dict:
             a, b = cache.get(i, "frame missing"), cache[idx]
             if isinstance(a, str) or isinstance(b, str):
                 row.update(status="decode_error", error=a if isinstance(a, str) else b)
+                pending.append((key, row, None, None))
             else:
-                (f0, x0), (f1, x1) = a, b
-                row.update(t0=f0.timestamp, t1=f1.timestamp)
-                try:
-                    upd, sample = process_pair(matcher, conf, unit, key, f0, f1, x0, x1)
-                except Exception as e:  # noqa: BLE001 - record, keep going
-                    upd, sample = {"status": "error", "error": f"{type(e).__name__}: {e}"}, None
-                    traceback.print_exc()
-                row.update(upd)
-                if sample is not None:
-                    row["shard"] = writer.write(sample)
-            rows.append(row)
-            if progress is not None:
-                progress(1)
+                row.update(t0=a[0].timestamp, t1=b[0].timestamp)
+                pending.append((key, row, a, b))
+            if len(pending) >= batch:
+                flush()
         for f in [f for f in cache if last_use.get(f, -1) <= idx]:
             del cache[f]
+    flush()
     writer.commit(rows)
     counts: dict[str, int] = {}
     for r in rows:

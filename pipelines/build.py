@@ -14,7 +14,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from dcorr.datagen.filters import FILTERS, FilterConf
-from dcorr.datagen.matchers import MatcherConf, resolve
+from dcorr.datagen.matchers import LEARNED, MatcherConf, resolve
 from dcorr.datagen.pairs import PairConf, chunk_pairs, select_pairs
 from dcorr.datagen.sources import SourceSpec, discover, probe, source_id
 from dcorr.datagen.worker import Unit, UnitConf, record_source_failure, run_unit
@@ -29,6 +29,8 @@ class BuildConf:
     pairs: PairConf = field(default_factory=PairConf)
     unit_pairs: int = 128  # pairs per work unit (one unit → one manifest, usually one shard)
     domain: str = ""
+    sfm: bool = False  # run pycolmap SfM on image folders / videos first and use it as GT
+    sfm_stride: int = 10  # videos: frames given to SfM
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -48,6 +50,13 @@ def validate(conf: BuildConf) -> BuildConf:
             raise BuildError(f"--filter pruner needs --checkpoint pointing at a fine-tuned pruner (got {ck!r})")
     if conf.unit_pairs < 1:
         raise BuildError("--unit-pairs must be >= 1")
+    if name in LEARNED:  # fail now, with the path, not after kornia's download retries in every worker
+        from dcorr.datagen import weights
+
+        try:
+            weights.resolve(name, conf.unit.matcher.weights)
+        except weights.MissingWeights as e:
+            raise BuildError(str(e)) from None
     return replace(conf, unit=replace(conf.unit, matcher=replace(conf.unit.matcher, name=name)))
 
 
@@ -61,17 +70,52 @@ def plan(conf: BuildConf, out: Path) -> tuple[list[Unit], list[tuple[Unit, str, 
             failed.append((placeholder, "no_media", spec.error))
             continue
         try:
+            if conf.sfm and spec.kind in ("images", "video"):
+                spec = _sfm_source(spec, sid, out, conf)
+            if spec.kind == "colmap":  # → a posed JSON with covisibility pairs, kept beside the dataset
+                from dcorr.datagen.importers import colmap_to_posed
+
+                posed_json = out / "sources" / f"{sid}.posed.json"
+                stats = colmap_to_posed(spec.path, spec.files[0], posed_json, min_covisible=conf.pairs.min_covisible)
+                spec = SourceSpec("posed", str(posed_json))
+                placeholder = Unit(f"{sid}-u00000", spec, sid, conf.domain, ())
+                (out / "sources" / f"{sid}.colmap.json").write_text(json.dumps(stats, indent=2))
             info = probe(spec)
         except Exception as e:  # noqa: BLE001 - zero-byte, truncated, not a video at all
             failed.append((placeholder, "decode_error", f"{type(e).__name__}: {e}".strip()[:300]))
             continue
-        pairs = select_pairs(info["n_frames"], info.get("fps"), conf.pairs, conf.unit.seed)
+        if info.get("pairs") is not None:  # explicit pairs (stereo rigs, covisibility)
+            pairs = info["pairs"]
+            if conf.pairs.max_pairs is not None and len(pairs) > conf.pairs.max_pairs:
+                import numpy as np
+
+                keep = np.sort(np.random.default_rng(conf.unit.seed).choice(len(pairs), conf.pairs.max_pairs, replace=False))
+                pairs = [pairs[k] for k in keep]
+            pairs = sorted(pairs, key=lambda p: (p[1], p[0]))
+        else:
+            pairs = select_pairs(info["n_frames"], info.get("fps"), conf.pairs, conf.unit.seed)
         if not pairs:
             failed.append((placeholder, "too_few_frames", f"{info['n_frames']} frame(s): no pair possible"))
             continue
         for c, chunk in enumerate(chunk_pairs(pairs, conf.unit_pairs)):
             units.append(Unit(f"{sid}-u{c:05d}", spec, sid, conf.domain, tuple(chunk), info.get("fps")))
     return units, failed
+
+
+def _sfm_source(spec: SourceSpec, sid: str, out: Path, conf: BuildConf) -> SourceSpec:
+    """Run (or reuse) pycolmap SfM for an image folder or video; returns a colmap spec."""
+    from dcorr.datagen.importers import run_sfm, video_frames
+
+    work = out / "sfm" / sid
+    done = work / "model.json"
+    if done.exists():
+        info = json.loads(done.read_text())
+        return SourceSpec("colmap", info["model"], (info["images"],))
+    frames = ([Path(f) for f in spec.files] if spec.kind == "images"
+              else video_frames(Path(spec.path), out / "sfm" / f"{sid}-frames", conf.sfm_stride))
+    model, images, stats = run_sfm(frames, work, sequential=spec.kind == "video")
+    done.write_text(json.dumps({"model": str(model), "images": str(images), **stats}))
+    return SourceSpec("colmap", str(model), (str(images),))
 
 
 _QUEUE = None

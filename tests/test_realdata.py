@@ -52,3 +52,133 @@ def test_chessboard_folder_builds_as_sequence_and_exhaustive(shared_data, tmp_pa
     assert len(rows) == 26 * 3 - 7  # 26 images, gaps 1/2/4
     _, rows = build(tmp_path / "exh", folder, extra=["--pairs", "exhaustive", "--max-pairs", "40"])
     assert len(rows) == 40 and len({r["pair_key"] for r in rows}) == 40
+
+
+# --- ground truth on real data (issue 3) ---------------------------------------------------------
+
+def _samples(root):
+    import io, json, tarfile
+
+    import numpy as np
+
+    out = {}
+    for tar in sorted((root / "shards").glob("*.tar")):
+        with tarfile.open(tar) as tf:
+            for m in tf:
+                key, _, ext = m.name.partition(".")
+                data = tf.extractfile(m).read()
+                out.setdefault(key, {})[ext.rsplit(".", 1)[0]] = (
+                    np.load(io.BytesIO(data), allow_pickle=False) if ext.endswith("npy") else json.loads(data))
+    return out
+
+
+def _chessboard_reference(corr, gt):
+    """The test's own epipolar check: cv2.undistortPoints (not dcorr's code), E = [t]x R, float64."""
+    import cv2
+    import numpy as np
+
+    def und(p, K, D):
+        return cv2.undistortPoints(p.reshape(-1, 1, 2).astype(np.float64), np.array(K), np.array(D)).reshape(-1, 2)
+
+    x1 = np.c_[und(corr[:, :2], gt["K1"], gt["D1"]), np.ones(len(corr))]
+    x2 = np.c_[und(corr[:, 2:], gt["K2"], gt["D2"]), np.ones(len(corr))]
+    t = np.array(gt["t_1to2_m"]) / np.linalg.norm(gt["t_1to2_m"])
+    E = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]]) @ np.array(gt["R_1to2"])
+    Ex1, Etx2 = x1 @ E.T, x2 @ E
+    num = np.sum(x2 * Ex1, 1) ** 2
+    return num * (1 / (Ex1[:, 0] ** 2 + Ex1[:, 1] ** 2) + 1 / (Etx2[:, 0] ** 2 + Etx2[:, 1] ** 2))
+
+
+@pytest.mark.parametrize("matcher", ["sift-nn", "sift-ratio"])
+def test_chessboard_rig_outlier_ratio_matches_reference(shared_data, tmp_path, matcher):
+    import json
+
+    import numpy as np
+
+    folder = shared_data / "stereo_chessboard"
+    gt = json.loads((folder / "gt.json").read_text())
+    posed = tmp_path / "rig.json"
+    dcorr("import", "stereo", str(folder / "gt.json"), "--out", str(posed))
+    out, rows = build(tmp_path, posed, extra=["--matcher", matcher])
+    ok = [r for r in rows if r["status"] == "ok"]
+    assert len(ok) >= 10, Counter(r["status"] for r in rows)
+    smp = _samples(out)
+    ratios, precs = [], []
+    for r in ok:
+        s = smp[r["pair_key"]]
+        ref = _chessboard_reference(s["corr"].astype(np.float64), gt)
+        assert r["label_kind"] == "epipolar" and r["n_labelled"] == len(ref)
+        np.testing.assert_allclose(s["gt_err"], ref, rtol=1e-3, atol=1e-9)
+        assert r["outlier_ratio_gt"] == pytest.approx(float(np.mean(ref >= 1e-4)), abs=1e-6)
+        kept = s["kept"]
+        assert r["kept_precision_gt"] == pytest.approx(float(np.mean(ref[kept] < 1e-4)), abs=1e-6)
+        ratios.append(r["outlier_ratio_gt"])
+        precs.append(r["kept_precision_gt"])
+    # measured: sift-nn ≈ 0.81 true outliers, sift-ratio far fewer; MAGSAC's kept set is mostly right
+    if matcher == "sift-nn":
+        assert np.mean(ratios) > 0.6
+    else:
+        assert np.mean(ratios) < 0.6
+    assert np.median(precs) > 0.7, precs
+
+
+def test_aloe_disparity_outlier_ratio_matches_reference(shared_data, tmp_path):
+    import cv2
+    import numpy as np
+
+    d = shared_data / "aloe"
+    posed = tmp_path / "aloe.json"
+    dcorr("import", "disparity", str(d / "aloeL.jpg"), str(d / "aloeR.jpg"), str(d / "aloeGT.png"), "--out", str(posed))
+    res = {}
+    for matcher in ("sift-nn", "sift-ratio"):
+        out, rows = build(tmp_path / matcher, posed, extra=["--matcher", matcher])
+        (r,) = [r for r in rows if r["status"] == "ok"]
+        (s,) = _samples(out).values()
+        disp = cv2.imread(str(d / "aloeGT.png"), cv2.IMREAD_UNCHANGED).astype(np.float64)
+        c = s["corr"].astype(np.float64)
+        xi, yi = np.rint(c[:, 0]).astype(int), np.rint(c[:, 1]).astype(int)
+        dv = disp[yi.clip(0, disp.shape[0] - 1), xi.clip(0, disp.shape[1] - 1)]
+        known = dv > 0
+        err = np.hypot(c[:, 2] - (c[:, 0] - dv), c[:, 3] - c[:, 1])
+        ref = float(np.mean(err[known] > 3.0))  # dcorr's disparity threshold: 3 px
+        # dcorr interpolates d bilinearly and labels only where all 4 neighbours are known
+        assert r["label_kind"] == "disparity" and 0.97 * known.sum() <= r["n_labelled"] <= known.sum()
+        assert r["outlier_ratio_gt"] == pytest.approx(ref, abs=0.02)
+        res[matcher] = r
+    assert res["sift-nn"]["outlier_ratio_gt"] > res["sift-ratio"]["outlier_ratio_gt"] + 0.1
+    assert 0.25 < res["sift-ratio"]["outlier_ratio_gt"] < 0.6  # data README: ≈ 36 % of ratio matches wrong
+    assert res["sift-ratio"]["kept_precision_gt"] > 0.9
+
+
+def test_pycolmap_registers_megamind_frames(shared_data, tmp_path):
+    from dcorr.datagen.importers import run_sfm, video_frames
+
+    frames = video_frames(shared_data / "videos" / "Megamind.avi", tmp_path / "frames", stride=6)[:24]
+    _, _, st = run_sfm(frames, tmp_path / "sfm", sequential=True)
+    assert st["registered"] >= 4, st
+    assert 0 < st["mean_reprojection_error_px"] < 2.0, st
+
+
+def test_learned_matchers_on_the_chessboard_rig(shared_data, tmp_path):
+    """Real weights (`dcorr weights install`, run by .ci/run). Measured on 4 pairs: sift-nn 0.80 true
+    outliers, sift-ratio 0.44 (428 matches), xfeat-lighterglue 0.10 (787), lightglue-disk 0.04 (880)."""
+    import numpy as np
+
+    from dcorr.datagen import weights as W
+
+    for m in ("xfeat-lighterglue", "lightglue-disk"):
+        try:
+            W.resolve(m)
+        except W.MissingWeights as e:
+            pytest.skip(str(e))
+    posed = tmp_path / "rig.json"
+    dcorr("import", "stereo", str(shared_data / "stereo_chessboard" / "gt.json"), "--out", str(posed))
+    res = {}
+    for m in ("sift-nn", "sift-ratio", "xfeat-lighterglue", "lightglue-disk"):
+        _, rows = build(tmp_path / m, posed, extra=["--matcher", m, "--max-pairs", "3"])
+        ok = [r for r in rows if r["status"] == "ok"]
+        assert len(ok) == 3, Counter(r["status"] for r in rows)
+        res[m] = (np.mean([r["outlier_ratio_gt"] for r in ok]), np.mean([r["n_putative"] for r in ok]))
+    for m in ("xfeat-lighterglue", "lightglue-disk"):
+        assert res[m][0] < 0.2 and res[m][0] < res["sift-ratio"][0] - 0.2 < res["sift-nn"][0] - 0.4, res
+        assert res[m][1] > res["sift-ratio"][1], res

@@ -22,8 +22,10 @@ class MatcherConf:
     num_corr: int = 2000
     ratio: float = 0.8  # Lowe ratio for sift-ratio
     n_features: int = 2000
-    device: str = "auto"
-    weights: str | None = None
+    device: str = "auto"  # learned matchers: auto | cpu | cuda
+    weights: str | None = None  # learned matchers: the user's own matcher checkpoint instead of the cache file
+    max_side: int | None = None  # learned matchers: long side they see (None: LightGlue family 1024, LoFTR 640)
+    batch: int = 8  # learned matchers on CUDA: pairs of equal shape per forward pass
 
 
 class Matcher(Protocol):
@@ -38,8 +40,21 @@ MATCHERS: dict[str, Callable[[MatcherConf], Matcher]] = {
     "sift-nn": lambda c: sift.SiftMatcher(c, mode="nn"),
     "sift-ratio": lambda c: sift.SiftMatcher(c, mode="ratio"),
     "sift-mutual": lambda c: sift.SiftMatcher(c, mode="mutual"),
+    # kornia's learned matchers, imported on first use (kornia's import costs ~1 s)
+    "lightglue-disk": lambda c: _learned().LightGlueMatcher(c, "disk", "lightglue-disk"),
+    "lightglue-aliked": lambda c: _learned().LightGlueMatcher(c, "aliked", "lightglue-aliked"),
+    "xfeat-lighterglue": lambda c: _learned().LightGlueMatcher(c, "xfeat", "xfeat-lighterglue"),
+    "loftr-outdoor": lambda c: _learned().LoFTRMatcher(c, "loftr-outdoor"),
+    "loftr-indoor": lambda c: _learned().LoFTRMatcher(c, "loftr-indoor"),
 }
-ALIASES: dict[str, str] = {}
+ALIASES: dict[str, str] = {"loftr": "loftr-outdoor", "lightglue": "lightglue-disk"}
+LEARNED = frozenset({"lightglue-disk", "lightglue-aliked", "xfeat-lighterglue", "loftr-outdoor", "loftr-indoor"})
+
+
+def _learned():
+    from . import learned
+
+    return learned
 
 
 def resolve(name: str) -> str:

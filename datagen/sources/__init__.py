@@ -10,7 +10,7 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
-from . import images, synthetic, video
+from . import images, posed, synthetic, video
 
 VIDEO_EXTS = {".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv", ".flv"}
 IMAGE_EXTS = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm"}
@@ -18,7 +18,8 @@ IMAGE_EXTS = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".ppm",
 
 @dataclass(frozen=True)
 class SourceSpec:
-    """kind: 'video' | 'images' | 'synthetic' | 'invalid'; path: file, folder or scene name."""
+    """kind: 'video' | 'images' | 'posed' | 'colmap' | 'synthetic' | 'invalid'; path: file, folder or
+    scene name. colmap: path = sparse model folder, files = (images folder,)."""
 
     kind: str
     path: str
@@ -68,9 +69,20 @@ def discover(sources: list[str]) -> list[SourceSpec]:
             if imgs:
                 specs.append(SourceSpec("images", s, tuple(str(p) for p in imgs)))
             continue
+        if s.startswith("colmap:"):
+            model, _, imgs = s.split(":", 1)[1].partition("@")
+            if not Path(model).is_dir():
+                raise SourceError(f"--source {s!r}: no COLMAP model folder {model!r}")
+            imgs = imgs or str(Path(model).parent.parent / "images" if Path(model).parent.name == "sparse"
+                               else Path(model).parent / "images")
+            specs.append(SourceSpec("colmap", model, (imgs,)))
+            continue
         p = Path(s)
         if not p.exists():
             raise SourceError(f"--source {s!r}: no such file or folder")
+        if p.is_file() and p.suffix.lower() == ".json":
+            specs.append(SourceSpec("posed", str(p)))
+            continue
         if p.is_dir():
             specs.extend(_folder_specs(p))
         else:
@@ -103,6 +115,8 @@ def probe(spec: SourceSpec) -> dict:
         return {"n_frames": len(spec.files), "fps": None}
     if spec.kind == "synthetic":
         return synthetic.probe(spec.path)
+    if spec.kind == "posed":
+        return posed.probe(spec.path)
     raise ValueError(spec.error or f"invalid source {spec.path}")
 
 
@@ -114,6 +128,8 @@ def read_frames(spec: SourceSpec, indices: list[int], long_side: int | None, see
         yield from images.read(spec.files, indices, long_side)
     elif spec.kind == "synthetic":
         yield from synthetic.read(spec.path, indices, long_side, seed)
+    elif spec.kind == "posed":
+        yield from posed.read(spec.path, indices, long_side)
     else:
         for i in indices:
             yield i, spec.error

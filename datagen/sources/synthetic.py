@@ -192,6 +192,26 @@ def render(scene: Scene, T: np.ndarray, seed: int | None = None, frame: int = 0)
     return np.clip(image, 0, 255).astype(np.uint8), depth.astype(np.float32)
 
 
+def raycast_depth(scene: Scene, T: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Exact z-depth at sub-pixel points (N, 2) by ray-casting the quads (float64), NaN on a miss.
+    Independent of the rendered depth map: the tests check labels against it."""
+    K = intrinsics(scene)
+    R, t = T[:3, :3], T[:3, 3]
+    C = -R.T @ t
+    rays = np.c_[(pts[:, 0] - K[0, 2]) / K[0, 0], (pts[:, 1] - K[1, 2]) / K[1, 1], np.ones(len(pts))] @ R
+    best = np.full(len(pts), np.inf)
+    for q in scene.quads:
+        o, a, b = (np.asarray(v, np.float64) for v in (q.origin, q.a, q.b))
+        n = np.cross(a, b)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = ((o - C) @ n) / (rays @ n)
+            P = C + s[:, None] * rays - o
+            al, be = P @ a / (a @ a), P @ b / (b @ b)
+            hit = (s > 1e-3) & (al >= 0) & (al <= 1) & (be >= 0) & (be <= 1)
+        best = np.where(hit & (s < best), s, best)
+    return np.where(np.isfinite(best), best, np.nan)
+
+
 def probe(name: str) -> dict:
     sc = SCENES[name]
     return {"n_frames": sc.n_frames, "fps": sc.fps, "width": sc.width, "height": sc.height}

@@ -1,0 +1,235 @@
+"""kornia's learned matchers: LightGlue on DISK / ALIKED features, LighterGlue on XFeat, and LoFTR.
+
+The low-outlier putative sets of the paper's ablation. Same contract as SIFT: `features(frame)` once per
+frame (LoFTR: its backbone maps, via `LoFTR.extract_features`), `match(fa, fb)` per pair, plus
+`match_batch(pairs)` which on CUDA runs pairs of equal shape in one forward pass.
+
+Images are resized so the long side is at most `max_side` (LightGlue family 1024, LoFTR 640, whose
+memory grows with the square of the side; LoFTR sides are also cut to multiples of 8). Keypoints come
+back in original-image pixels (pixel-centre convention). Weights load from local files only
+(`dcorr.datagen.weights`); models are built with kornia's classes and no pretrained download.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .. import weights as W
+
+_MODELS: dict[tuple, object] = {}  # one model set per process and config: units reuse it
+
+
+def pick_device(name: str):
+    import torch
+
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError("--device cuda asked for, but torch sees no CUDA device")
+    return torch.device(name)
+
+
+def _load(path) -> dict:
+    import torch
+
+    return torch.load(str(path), map_location="cpu", weights_only=True)
+
+
+def image_tensor(frame, max_side: int, multiple: int = 1, gray: bool = False, device=None):
+    """Frame → (1, C, H, W) float32 in [0, 1] at ≤ max_side, and (sx, sy): tensor px per original px."""
+    import torch
+
+    img = frame.image
+    if gray and img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+    if not gray and img.ndim == 2:
+        img = cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
+    h, w = img.shape[:2]
+    s = min(1.0, max_side / max(h, w))
+    tw, th = max(multiple, int(round(w * s)) // multiple * multiple), max(multiple, int(round(h * s)) // multiple * multiple)
+    if (tw, th) != (w, h):
+        img = cv2.resize(img, (tw, th), interpolation=cv2.INTER_AREA)
+    t = torch.from_numpy(np.ascontiguousarray(img)).float().div_(255.0)
+    t = t[None, None] if gray else t.permute(2, 0, 1)[None]
+    ow, oh = frame.orig_size
+    return t.to(device), (tw / ow, th / oh)
+
+
+def to_original(p, s) -> np.ndarray:
+    """Tensor-pixel coordinates (n, 2) → original-image pixels (pixel-centre convention)."""
+    p = p.detach().float().cpu().numpy()
+    return ((p + 0.5) / np.asarray(s, np.float32) - 0.5).astype(np.float32)
+
+
+@dataclass
+class KeypointFeatures:
+    kpts: object  # (n, 2) torch, tensor pixels
+    desc: object  # (n, D) torch
+    size: tuple[int, int]  # (w, h) tensor pixels
+    s: tuple[float, float]  # tensor px per original px
+
+
+# --- LightGlue family -------------------------------------------------------------------------------
+
+def _lightglue(features: str, path, device):
+    import torch
+    from kornia.feature import LightGlue
+
+    arch = {k: v for k, v in LightGlue.features[features].items() if k != "weights"}
+    model = LightGlue(features=None, flash=device.type == "cuda", mp=device.type == "cuda", **arch)
+    sd = _load(path)
+    sd = {k.removeprefix("matcher."): v for k, v in sd.items()}  # LighterGlue stores a 'matcher.' prefix
+    for i in range(model.conf.n_layers):  # names of the original release → kornia's module names
+        sd = {k.replace(f"self_attn.{i}.", f"transformers.{i}.self_attn.")
+              .replace(f"cross_attn.{i}.", f"transformers.{i}.cross_attn."): v for k, v in sd.items()}
+    res = model.load_state_dict(sd, strict=False)
+    learned = {n for n, _ in model.named_parameters()}
+    missing = [k for k in res.missing_keys if k in learned]
+    if missing:
+        raise ValueError(f"{path}: not a LightGlue '{features}' checkpoint (missing {missing[:3]} …)")
+    return model.eval().to(device), torch
+
+
+def _extractor(kind: str, path, n: int, device):
+    from kornia.feature import ALIKED, DISK, XFeat
+
+    if kind == "disk":
+        m = DISK()
+        m.load_state_dict(_load(path)["extractor"])
+    elif kind == "aliked":
+        m = ALIKED(model_name="aliked-n16", max_num_keypoints=n, detection_threshold=0.0)
+        m.load_state_dict(_load(path))
+    else:
+        m = XFeat(top_k=n)
+        m.net.load_state_dict(_load(path))
+    return m.eval().to(device)
+
+
+class LightGlueMatcher:
+    """kind: 'disk' | 'aliked' | 'xfeat' (XFeat + LighterGlue)."""
+
+    def __init__(self, conf, kind: str, name: str):
+        self.conf, self.kind, self.name = conf, kind, name
+        self.device = pick_device(conf.device)
+        self.max_side = conf.max_side or 1024
+        key = (name, conf.weights, str(self.device), conf.n_features)
+        if key not in _MODELS:
+            ext_path, lg_path = W.resolve(name, conf.weights)
+            _MODELS[key] = (_extractor(kind, ext_path, conf.n_features, self.device),
+                            _lightglue(kind, lg_path, self.device)[0])
+        self.extractor, self.lightglue = _MODELS[key]
+
+    def features(self, frame) -> KeypointFeatures:
+        import torch
+
+        img, s = image_tensor(frame, self.max_side, device=self.device)
+        with torch.inference_mode():
+            if self.kind == "disk":
+                f = self.extractor(img, n=self.conf.n_features, pad_if_not_divisible=True)[0]
+                kp, desc = f.keypoints, f.descriptors
+            elif self.kind == "aliked":
+                f = self.extractor(img)[0]
+                kp, desc = f.keypoints, f.descriptors
+            else:
+                f = self.extractor.detectAndCompute(img, top_k=self.conf.n_features)[0]
+                kp, desc = f["keypoints"], f["descriptors"]
+        return KeypointFeatures(kp.float(), desc.float(), (img.shape[3], img.shape[2]), s)
+
+    def match(self, fa, fb):
+        return self.match_batch([(fa, fb)])[0]
+
+    def match_batch(self, pairs):
+        """Pairs with equal keypoint counts share one forward on CUDA; on CPU each runs alone
+        (one process per core is the faster layout there)."""
+        import torch
+
+        from . import cap
+
+        out: list = [None] * len(pairs)
+        groups: dict[tuple, list[int]] = {}
+        for k, (fa, fb) in enumerate(pairs):
+            if len(fa.kpts) < 2 or len(fb.kpts) < 2:
+                out[k] = (np.zeros((0, 4), np.float32), np.zeros((0,), np.float32))
+                continue
+            shape = (len(fa.kpts), len(fb.kpts)) if self.device.type == "cuda" else (k,)
+            groups.setdefault(shape, []).append(k)
+        for idx in groups.values():
+            for chunk in (idx[i:i + max(1, self.conf.batch)] for i in range(0, len(idx), max(1, self.conf.batch))):
+                data = {}
+                for side in (0, 1):
+                    fs = [pairs[k][side] for k in chunk]
+                    data[f"image{side}"] = {
+                        "keypoints": torch.stack([f.kpts for f in fs]), "descriptors": torch.stack([f.desc for f in fs]),
+                        "image_size": torch.tensor([f.size for f in fs], dtype=torch.float32, device=self.device)}
+                with torch.inference_mode():
+                    res = self.lightglue(data)
+                for b, k in enumerate(chunk):
+                    fa, fb = pairs[k]
+                    m, sc = res["matches"][b], res["scores"][b]
+                    corr = np.concatenate([to_original(fa.kpts[m[:, 0]], fa.s), to_original(fb.kpts[m[:, 1]], fb.s)], 1)
+                    out[k] = cap(corr, sc.float().cpu().numpy().astype(np.float32), self.conf.num_corr)
+        return out
+
+
+# --- LoFTR ------------------------------------------------------------------------------------------
+
+class LoFTRMatcher:
+    """Detector-free: per-frame 'features' are LoFTR's backbone maps (coarse + fine), computed once."""
+
+    def __init__(self, conf, name: str, random_weights: bool = False):
+        import torch
+        from kornia.feature import LoFTR
+
+        self.conf, self.name = conf, name
+        self.device = pick_device(conf.device)
+        self.max_side = conf.max_side or 640
+        key = (name, conf.weights, str(self.device), random_weights)
+        if key not in _MODELS:
+            model = LoFTR(pretrained=None)
+            if random_weights:  # plumbing tests only: the output is meaningless
+                torch.manual_seed(0)
+            else:
+                _, path = W.resolve(name, conf.weights)
+                sd = _load(path)
+                model.load_state_dict(sd.get("state_dict", sd))
+            _MODELS[key] = model.eval().to(self.device)
+        self.model = _MODELS[key]
+
+    def features(self, frame):
+        import torch
+
+        img, s = image_tensor(frame, self.max_side, multiple=8, gray=True, device=self.device)
+        with torch.inference_mode():
+            maps = self.model.extract_features(img)
+        return {"maps": maps, "size": (img.shape[3], img.shape[2]), "s": s}
+
+    def match(self, fa, fb):
+        return self.match_batch([(fa, fb)])[0]
+
+    def match_batch(self, pairs):
+        import torch
+
+        from . import cap
+
+        out: list = [None] * len(pairs)
+        groups: dict[tuple, list[int]] = {}
+        for k, (fa, fb) in enumerate(pairs):
+            shape = (fa["size"], fb["size"]) if self.device.type == "cuda" else (k,)
+            groups.setdefault(shape, []).append(k)
+        amp = self.device.type == "cuda"
+        for idx in groups.values():
+            for chunk in (idx[i:i + max(1, self.conf.batch)] for i in range(0, len(idx), max(1, self.conf.batch))):
+                data = {f"features{side}": {m: torch.cat([pairs[k][side]["maps"][m] for k in chunk])
+                                            for m in ("coarse", "fine")} for side in (0, 1)}
+                with torch.inference_mode(), torch.autocast(self.device.type, dtype=torch.float16, enabled=amp):
+                    res = self.model(data)
+                bi = res["batch_indexes"]
+                for b, k in enumerate(chunk):
+                    sel = bi == b
+                    fa, fb = pairs[k]
+                    corr = np.concatenate([to_original(res["keypoints0"][sel], fa["s"]),
+                                           to_original(res["keypoints1"][sel], fb["s"])], 1)
+                    out[k] = cap(corr, res["confidence"][sel].float().cpu().numpy(), self.conf.num_corr)
+        return out
