@@ -18,6 +18,7 @@ import random
 import sys
 import warnings
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -40,6 +41,7 @@ class LoaderConf:
     workers: int = 0
     strict: bool = False
     virtual: int = 20  # virtual correspondences per side of the grid (20 × 20 = 400)
+    subset: str | None = None  # a subset file (dcorr select / --select): read only its (shard, key) pairs
 
 
 def expand_shards(patterns) -> list[str]:
@@ -85,7 +87,39 @@ def _worker() -> tuple[int, int]:
     return (info.id, info.num_workers) if info else (0, 1)
 
 
-def shard_stream(urls: list[str], conf: LoaderConf, epoch: int):
+def shard_weights(urls: list[str]) -> list[float] | None:
+    """Per-shard draw weights for resampled reading: (pairs in the shard) × (its part's `weight` in a
+    mixture's dataset.json), so every pair of a part is drawn at the part's rate. None: uniform
+    (shards not in a dcorr dataset folder, or no weights other than 1)."""
+    import re
+
+    import pyarrow.dataset as pads
+
+    roots: dict[str, dict] = {}
+    out = []
+    for u in urls:
+        p = Path(u)
+        root = p.parent.parent
+        if p.parent.name != "shards" or not (root / "dataset.json").exists():
+            return None
+        if str(root) not in roots:
+            sw = json.loads((root / "dataset.json").read_text()).get("source_weights") or {}
+            t = pads.dataset(str(root / "manifests"), format="parquet").to_table(
+                columns=["shard"], filter=pads.field("status") == "ok")
+            counts: dict[str, int] = {}
+            for name in t["shard"].to_pylist():
+                counts[name] = counts.get(name, 0) + 1
+            roots[str(root)] = {"weights": sw, "counts": counts}
+        info = roots[str(root)]
+        m = re.match(r"^(.*)-u\d{5}-\d{3}\.tar$", p.name)
+        w = info["weights"].get(m.group(1), 1.0) if m else 1.0
+        out.append(w * info["counts"].get(p.name, 0))
+    if not any(w != 1.0 for r in roots.values() for w in r["weights"].values()):
+        return None  # plain dataset: keep the uniform draw (byte-for-byte the old behaviour)
+    return out
+
+
+def shard_stream(urls: list[str], conf: LoaderConf, epoch: int, weights: list[float] | None = None):
     """Yields {'url': …}. Resampled: an endless seeded draw per (seed, epoch, rank, worker).
     Otherwise each rank × worker takes a disjoint slice, shuffled with the seed."""
     rank, world = _rank_world()
@@ -93,7 +127,7 @@ def shard_stream(urls: list[str], conf: LoaderConf, epoch: int):
     rng = random.Random(f"{conf.seed}:{epoch}:{rank}:{wid}")
     if conf.resampled:
         while True:
-            yield {"url": rng.choice(urls)}
+            yield {"url": rng.choices(urls, weights)[0] if weights else rng.choice(urls)}
     mine = urls[rank * nw + wid::world * nw]
     rng.shuffle(mine)
     for u in mine:
@@ -215,7 +249,17 @@ def collate(batch: list[dict]) -> dict:
 
 def make_pipeline(conf: LoaderConf, epoch: int = 0, handler: SkipCounter | None = None,
                   transform: Transform | None = None) -> wds.DataPipeline:
-    urls = expand_shards(conf.shards)
+    keys = None
+    if conf.subset:
+        from dcorr.manifests.select import read_subset
+
+        keys = read_subset(conf.subset)
+        urls = sorted(keys)
+        if not urls:
+            raise ValueError(f"{conf.subset}: the selection is empty")
+    else:
+        urls = expand_shards(conf.shards)
+    weights = shard_weights(urls) if conf.resampled else None
     rank, world = _rank_world()
     if not conf.resampled and len(urls) < world * max(conf.workers, 1):
         raise ValueError(f"{len(urls)} shard(s) for {world} rank(s) × {max(conf.workers, 1)} loader worker(s): "
@@ -223,8 +267,9 @@ def make_pipeline(conf: LoaderConf, epoch: int = 0, handler: SkipCounter | None 
     handler = handler or SkipCounter(conf.strict)
     transform = transform or Transform(conf, np.random.default_rng([conf.seed, epoch, rank]))
     stages = [
-        lambda _=None: shard_stream(urls, conf, epoch),
+        lambda _=None: shard_stream(urls, conf, epoch, weights),
         wds.tarfile_to_samples(handler=handler),
+        *([wds.select(lambda s: s["__key__"] in keys.get(s.get("__url__"), ()))] if keys is not None else []),
         wds.map(decode, handler=handler),
         wds.map(transform),
         wds.select(lambda s: s is not None),

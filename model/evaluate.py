@@ -59,7 +59,8 @@ def evaluate_model(model: Pruner, loader_conf: LoaderConf, device: torch.device)
     return report
 
 
-def evaluate(checkpoint: str, shards: tuple[str, ...], device: str = "auto", strict: bool = False) -> dict:
+def evaluate(checkpoint: str, shards: tuple[str, ...], device: str = "auto", strict: bool = False,
+             subset: str | None = None) -> dict:
     dev = pick_device(device)
     model = load_pruner(checkpoint, dev)
-    return evaluate_model(model, LoaderConf(shards=shards, strict=strict), dev)
+    return evaluate_model(model, LoaderConf(shards=shards, strict=strict, subset=subset), dev)

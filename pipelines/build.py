@@ -32,8 +32,21 @@ class BuildConf:
     sfm: bool = False  # run pycolmap SfM on image folders / videos first and use it as GT
     sfm_stride: int = 10  # videos: frames given to SfM
 
+    weight: float = 1.0  # mixtures: relative sampling weight of this part's shards in the loader
+
     def to_json(self) -> dict:
         return asdict(self)
+
+
+@dataclass(frozen=True)
+class Mixture:
+    """Several build parts (each: sources, domain, matcher, filter, pair options, weight) into one
+    dataset, as a DiverseCorr-style spec file describes (`dcorr build --spec FILE.toml`)."""
+
+    parts: tuple[BuildConf, ...]
+
+    def to_json(self) -> dict:
+        return {"mixture": [p.to_json() for p in self.parts]}
 
 
 class BuildError(RuntimeError):
@@ -60,10 +73,11 @@ def validate(conf: BuildConf) -> BuildConf:
     return replace(conf, unit=replace(conf.unit, matcher=replace(conf.unit.matcher, name=name)))
 
 
-def plan(conf: BuildConf, out: Path) -> tuple[list[Unit], list[tuple[Unit, str, str]]]:
-    """Units to run, plus sources that failed to plan (unit, status, error). Cheap: no decoding."""
+def plan(conf: BuildConf, out: Path, first: int = 0) -> tuple[list[Unit], list[tuple[Unit, str, str]]]:
+    """Units to run, plus sources that failed to plan (unit, status, error). Cheap: no decoding.
+    first: index of this part's first source (source ids stay unique across a mixture's parts)."""
     units, failed = [], []
-    for k, spec in enumerate(discover(list(conf.sources))):
+    for k, spec in enumerate(discover(list(conf.sources)), start=first):
         sid = source_id(k, spec)
         placeholder = Unit(f"{sid}-u00000", spec, sid, conf.domain, ())
         if spec.kind == "invalid":
@@ -140,29 +154,35 @@ def _check_config(out: Path, conf: BuildConf) -> None:
             raise BuildError(f"{out} holds a dataset built with a different config; use a new --out or --overwrite")
 
 
-def main(conf: BuildConf, out: Path, workers: int | None = None, overwrite: bool = False, quiet: bool = False) -> dict:
+def main(conf: BuildConf | Mixture, out: Path, workers: int | None = None, overwrite: bool = False,
+         quiet: bool = False) -> dict:
     """Build (or resume) a dataset in `out`. Returns the summary also written to out/dataset.json."""
-    conf = validate(conf)
+    parts = tuple(validate(p) for p in (conf.parts if isinstance(conf, Mixture) else (conf,)))
+    conf = Mixture(parts) if isinstance(conf, Mixture) else parts[0]
     out = Path(out)
     if overwrite and out.exists():
         shutil.rmtree(out)
     out.mkdir(parents=True, exist_ok=True)
     _check_config(out, conf)
     shutil.rmtree(out / ".tmp", ignore_errors=True)  # leftovers of a killed run: never visible, always redone
-    units, failed = plan(conf, out)
-    for unit, status, error in failed:
-        if not unit_done(out, unit.name):
-            record_source_failure(str(out), unit, conf.unit, status, error)
-    todo = [u for u in units if not unit_done(out, u.name)]
-    _write_dataset_json(out, conf, done=False)
-    workers = max(1, min(workers or os.cpu_count() or 1, len(todo) or 1))
-    total = sum(len(u.pairs) for u in todo)
-    _execute(todo, conf.unit, out, workers, total, quiet)
+    tasks, weights, first = [], {}, 0
+    for part in parts:
+        units, failed = plan(part, out, first)
+        first += len(discover(list(part.sources)))
+        for unit, status, error in failed:
+            if not unit_done(out, unit.name):
+                record_source_failure(str(out), unit, part.unit, status, error)
+        weights.update({u.source_id: part.weight for u in units})
+        tasks += [(u, part.unit) for u in units if not unit_done(out, u.name)]
+    _write_dataset_json(out, conf, done=False, weights=weights)
+    workers = max(1, min(workers or os.cpu_count() or 1, len(tasks) or 1))
+    total = sum(len(u.pairs) for u, _ in tasks)
+    _execute(tasks, out, workers, total, quiet)
     shutil.rmtree(out / ".tmp", ignore_errors=True)
-    return _write_dataset_json(out, conf, done=True)
+    return _write_dataset_json(out, conf, done=True, weights=weights)
 
 
-def _execute(todo: list[Unit], uconf: UnitConf, out: Path, workers: int, total: int, quiet: bool) -> None:
+def _execute(tasks: list[tuple[Unit, UnitConf]], out: Path, workers: int, total: int, quiet: bool) -> None:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
     cols = (TextColumn("[bold]build"), BarColumn(), MofNCompleteColumn(), TextColumn("pairs"),
@@ -176,7 +196,7 @@ def _execute(todo: list[Unit], uconf: UnitConf, out: Path, workers: int, total: 
                 bar.advance(task, n)
                 bar.update(task, rate=f"{bar.tasks[task].completed / (time.perf_counter() - t0):.1f}")
 
-            for u in todo:
+            for u, uconf in tasks:
                 run_unit(u, uconf, str(out), advance)
             return
         # forkserver: workers fork from a clean server that has imported the worker once (webdataset
@@ -192,9 +212,9 @@ def _execute(todo: list[Unit], uconf: UnitConf, out: Path, workers: int, total: 
             for k, v in saved.items():
                 os.environ.pop(k) if v is None else os.environ.__setitem__(k, v)
         with pool:
-            pending = pool.imap_unordered(_run, [(u, uconf, str(out)) for u in todo])
+            pending = pool.imap_unordered(_run, [(u, uconf, str(out)) for u, uconf in tasks])
             done = 0
-            while done < len(todo):
+            while done < len(tasks):
                 try:
                     pending.next(timeout=0.2)
                     done += 1
@@ -218,7 +238,7 @@ def _drain(q, bar, task) -> None:
             bar.update(task, rate=f"{t.completed / t.elapsed:.1f}")
 
 
-def _write_dataset_json(out: Path, conf: BuildConf, done: bool) -> dict:
+def _write_dataset_json(out: Path, conf: BuildConf | Mixture, done: bool, weights: dict | None = None) -> dict:
     import pyarrow.compute as pc
     import pyarrow.dataset as ds
 
@@ -230,7 +250,9 @@ def _write_dataset_json(out: Path, conf: BuildConf, done: bool) -> dict:
         vc = pc.value_counts(tab["status"]).to_pylist()
         counts = {d["values"]: d["counts"] for d in sorted(vc, key=lambda d: d["values"])}
         n_units = len(list(mdir.glob("*.parquet")))
-    summary = {"schema_version": SCHEMA_VERSION, "dcorr_version": dcorr_version(), "seed": conf.unit.seed,
+    seed = (conf.parts[0] if isinstance(conf, Mixture) else conf).unit.seed
+    summary = {"schema_version": SCHEMA_VERSION, "dcorr_version": dcorr_version(), "seed": seed,
+               "source_weights": weights or {},
                "config": conf.to_json(), "complete": done, "units_done": n_units,
                "pairs_attempted": sum(counts.values()), "pairs_ok": counts.get("ok", 0), "status_counts": counts,
                "shards": sorted(p.name for p in (out / "shards").glob("*.tar")) if (out / "shards").exists() else []}
@@ -240,4 +262,4 @@ def _write_dataset_json(out: Path, conf: BuildConf, done: bool) -> dict:
     return summary
 
 
-__all__ = ["BuildConf", "BuildError", "main", "plan", "SourceSpec"]
+__all__ = ["BuildConf", "BuildError", "Mixture", "main", "plan", "SourceSpec"]

@@ -28,8 +28,10 @@ def _ints(s: Optional[str]) -> Optional[tuple[int, ...]]:
 
 @app.command()
 def build(
-    source: Annotated[list[str], typer.Option("--source", "-s", help="video file, folder, glob, or synthetic:NAME (repeatable)")],
     out: Annotated[Path, typer.Option("--out", "-o", help="dataset folder")],
+    source: Annotated[Optional[list[str]], typer.Option("--source", "-s", help="video file, folder, glob, posed JSON, "
+                                                          "colmap:MODEL[@IMAGES] or synthetic:NAME (repeatable)")] = None,
+    spec: Annotated[Optional[Path], typer.Option(help="TOML mixture: several sources, each with domain and options")] = None,
     matcher: Annotated[str, typer.Option(help="sift-nn | sift-ratio | sift-mutual | lightglue-disk (lightglue) | "
                                           "lightglue-aliked | xfeat-lighterglue | loftr-outdoor (loftr) | loftr-indoor")] = "sift-nn",
     device: Annotated[str, typer.Option(help="learned matchers: auto | cpu | cuda")] = "auto",
@@ -60,26 +62,28 @@ def build(
     quiet: Annotated[bool, typer.Option(help="no progress bar")] = False,
 ):
     """Match frame pairs from videos / image folders / scenes into WebDataset shards + Parquet manifests."""
-    from dcorr.datagen.filters import FilterConf
-    from dcorr.datagen.matchers import MatcherConf
-    from dcorr.datagen.pairs import PairConf
     from dcorr.datagen.sources import SourceError
-    from dcorr.datagen.worker import UnitConf
-    from dcorr.pipelines.build import BuildConf, BuildError, main
+    from dcorr.pipelines.build import BuildError, main
+    from dcorr.pipelines.spec import load_spec, make_conf
 
-    mconf = MatcherConf(name=matcher, num_corr=num_corr, device=device, max_side=max_side, batch=batch,
-                        weights=str(weights.resolve()) if weights else None)
-    if workers is None and device != "cpu" and matcher not in ("sift-nn", "sift-ratio", "sift-mutual"):
+    if bool(source) == bool(spec):
+        _fail("give --source (repeatable) or --spec FILE.toml, not both")
+    opts = dict(matcher=matcher, device=device, weights=weights, max_side=max_side, batch=batch, filter=filter,
+                checkpoint=checkpoint, pruner_th=pruner_th, seed=seed, pairs=pairs, stride=stride, gaps=gaps,
+                max_pairs=max_pairs, resize=resize, num_corr=num_corr, ransac_px=ransac_px, min_motion=min_motion,
+                min_matches=min_matches, unit_pairs=unit_pairs, shard_maxcount=shard_maxcount,
+                shard_maxsize=shard_maxsize, domain=domain, sfm=sfm, min_covisible=min_covisible)
+    try:
+        # with --spec, the file holds the options; only --seed from the command line applies on top
+        conf = load_spec(spec, **({"seed": seed} if seed else {})) if spec else make_conf(source, **opts)
+    except BuildError as e:
+        _fail(str(e))
+    parts = getattr(conf, "parts", (conf,))
+    if workers is None and any(p.unit.matcher.name not in ("sift-nn", "sift-ratio", "sift-mutual")
+                               and p.unit.matcher.device != "cpu" for p in parts):
         import torch
 
         workers = 1 if torch.cuda.is_available() else None  # one process owns the GPU and batches pairs
-    uconf = UnitConf(mconf, FilterConf(name=filter, threshold_px=ransac_px,
-                                                                checkpoint=str(checkpoint.resolve()) if checkpoint else None,
-                                                                pruner_th=pruner_th),
-                     resize=resize, min_motion_px=min_motion, min_matches=min_matches, seed=seed,
-                     shard_maxcount=shard_maxcount, shard_maxsize=shard_maxsize)
-    conf = BuildConf(tuple(source), uconf, PairConf(pairs, stride, _ints(gaps), max_pairs, min_covisible), unit_pairs,
-                     domain, sfm=sfm)
     try:
         summary = main(conf, out, workers=workers, overwrite=overwrite, quiet=quiet)
     except (SourceError, BuildError, ValueError) as e:
@@ -289,11 +293,39 @@ def import_hdf5(path: Annotated[Path, typer.Argument(help="OANet/CLNet dump, e.g
     _done({k: v for k, v in res.items() if k != "shards"}, out)
 
 
-def _loader(shards, mode, n, batch, workers, seed, resampled, epoch_batches, strict, min_kept=64):
+def _loader(shards, mode, n, batch, workers, seed, resampled, epoch_batches, strict, min_kept=64, subset=None):
     from dcorr.model.data import LoaderConf
 
     return LoaderConf(shards=tuple(shards), mode=mode, n=n, batch=batch, workers=workers, seed=seed,
-                      resampled=resampled, epoch_batches=epoch_batches, strict=strict, min_kept=min_kept)
+                      resampled=resampled, epoch_batches=epoch_batches, strict=strict, min_kept=min_kept,
+                      subset=subset)
+
+
+def _subset(shards, select: Optional[str], subset: Optional[Path], out: Path) -> Optional[str]:
+    """--select EXPR over dataset folders → OUT/subset.json (kept with the run); or a given --subset file."""
+    if select and subset:
+        _fail("give --select or --subset, not both")
+    if subset:
+        if not subset.exists():
+            _fail(f"--subset {subset}: no such file")
+        return str(subset.resolve())
+    if not select:
+        return None
+    from dcorr.manifests.select import parse, write_subset
+
+    try:
+        doc = write_subset(list(shards), parse(select), out / "subset.json", select)
+    except (ValueError, FileNotFoundError) as e:
+        _fail(str(e))
+    if not doc["pairs"]:
+        _fail(f"--select {select!r} matches no ok pairs in {list(shards)}")
+    typer.echo(f"--select: {doc['pairs']} pairs in {len(doc['shards'])} shards → {out / 'subset.json'}")
+    return str((out / "subset.json").resolve())
+
+
+Select = Annotated[Optional[str], typer.Option("--select", help="subset over the manifests of --shards dataset folders, "
+                                               "e.g. 'domain=indoor;outlier_gt=:0.9;count=1000;seed=0'")]
+Subset = Annotated[Optional[Path], typer.Option("--subset", help="a subset file written by `dcorr select`")]
 
 
 def _run_training(conf, quiet: bool) -> None:
@@ -335,6 +367,8 @@ def pretrain(
     resume: Annotated[bool, typer.Option(help="continue RUN/last.ckpt")] = False,
     strict: Annotated[bool, typer.Option(help="a corrupt shard is fatal")] = False,
     quiet: Annotated[bool, typer.Option()] = False,
+    select: Select = None,
+    subset: Subset = None,
 ):
     """Pre-train an encoder with CorrMAE (masked inlier reconstruction) on the kept matches of shards."""
     from dcorr.model.corrmae import CorrMAEConf
@@ -345,7 +379,7 @@ def pretrain(
     conf = TrainConf(kind="pretrain", out=str(out), mae=mae, steps=steps, lr=lr, warmup=warmup, save_every=save_every,
                      seed=seed, device=device, resume=resume,
                      loader=_loader(shards, "pretrain", num_kept, batch, workers, seed, not no_resample, epoch_batches,
-                                    strict, min_kept))
+                                    strict, min_kept, _subset(shards, select, subset, out)))
     _run_training(conf, quiet)
 
 
@@ -371,6 +405,8 @@ def finetune(
     resume: Annotated[bool, typer.Option()] = False,
     strict: Annotated[bool, typer.Option()] = False,
     quiet: Annotated[bool, typer.Option()] = False,
+    select: Select = None,
+    subset: Subset = None,
 ):
     """Fine-tune the iterative pruner on GT-labelled shards (optionally from a CorrMAE checkpoint)."""
     from dcorr.model.pruner import PrunerConf
@@ -381,7 +417,8 @@ def finetune(
     conf = TrainConf(kind="finetune", out=str(out), pruner=PrunerConf(encoder=encoder, channels=channels),
                      steps=steps, lr=lr, ess_start=ess_start, ess_beta=ess_beta, init=str(init) if init else None,
                      save_every=save_every, seed=seed, device=device, resume=resume,
-                     loader=_loader(shards, "finetune", num_corr, batch, workers, seed, not no_resample, epoch_batches, strict))
+                     loader=_loader(shards, "finetune", num_corr, batch, workers, seed, not no_resample, epoch_batches,
+                                    strict, subset=_subset(shards, select, subset, out)))
     _run_training(conf, quiet)
 
 
@@ -392,6 +429,7 @@ def eval_cmd(
     as_json: Annotated[bool, typer.Option("--json", help="print JSON")] = False,
     device: Annotated[str, typer.Option()] = "auto",
     strict: Annotated[bool, typer.Option()] = False,
+    subset: Subset = None,
 ):
     """Pose AUC@5/10/20 (DLT and RANSAC), P/R/F1 per source and overall."""
     from dcorr.model.evaluate import evaluate
@@ -399,7 +437,7 @@ def eval_cmd(
     if not checkpoint.exists():
         _fail(f"--checkpoint {checkpoint}: no such file")
     try:
-        rep = evaluate(str(checkpoint), tuple(shards), device, strict)
+        rep = evaluate(str(checkpoint), tuple(shards), device, strict, str(subset) if subset else None)
     except (FileNotFoundError, ValueError, RuntimeError) as e:
         _fail(str(e))
     if as_json:
@@ -424,3 +462,68 @@ def main() -> None:  # python -m dcorr.pipelines.cli
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+@app.command(name="select")
+def select_cmd(
+    datasets: Annotated[list[Path], typer.Argument(help="dataset folders")],
+    select: Annotated[str, typer.Option("--select", help="e.g. 'domain=indoor,outdoor;matcher=sift-nn;"
+                                        "outlier_gt=0.2:0.9;count=1000;seed=0'")],
+    out: Annotated[Optional[Path], typer.Option(help="write a subset file (for --subset)")] = None,
+):
+    """Preview or save a subset of ok pairs chosen over the manifests (no rebuild, no shard reads)."""
+    from dcorr.manifests.select import parse, select as run, write_subset
+
+    try:
+        sel = parse(select)
+        if out is not None:
+            doc = write_subset(list(datasets), sel, out, select)
+            typer.echo(f"{out}: {doc['pairs']} pairs in {len(doc['shards'])} shards")
+            return
+        t = run(list(datasets), sel)
+    except (ValueError, FileNotFoundError) as e:
+        _fail(str(e))
+    by: dict = {}
+    for d, m in zip(t["domain"].to_pylist(), t["matcher"].to_pylist()):
+        by[(d, m)] = by.get((d, m), 0) + 1
+    typer.echo(json.dumps({"pairs": len(t), "by_domain_matcher": {f"{d or '-'}/{m}": n for (d, m), n in sorted(by.items())}}))
+
+
+@app.command()
+def ablate(
+    source: Annotated[list[str], typer.Option("--source", "-s", help="pre-training sources (repeatable)")],
+    matchers: Annotated[str, typer.Option(help="settings MATCHER[+FILTER], comma-separated, e.g. "
+                                         "sift-nn,sift-ratio,xfeat-lighterglue,lightglue-disk+ransac")],
+    finetune_source: Annotated[list[str], typer.Option("--finetune-source", help="fine-tuning sources (repeatable)")],
+    eval_source: Annotated[list[str], typer.Option("--eval-source", help="held-out evaluation sources (repeatable)")],
+    out: Annotated[Path, typer.Option(help="ablation folder (resumable)")],
+    steps: Annotated[int, typer.Option(help="pre-training steps per setting")] = 200,
+    finetune_steps: Annotated[int, typer.Option()] = 200,
+    encoder: Annotated[str, typer.Option()] = "corrformer-small",
+    channels: Annotated[int, typer.Option()] = 128,
+    batch: Annotated[int, typer.Option()] = 32,
+    num_kept: Annotated[int, typer.Option(help="M: correspondences per pre-training sample")] = 512,
+    num_corr: Annotated[int, typer.Option(help="N: putatives per fine-tuning sample")] = 2000,
+    max_pairs: Annotated[Optional[int], typer.Option(help="cap pairs per source in every build")] = None,
+    seed: Annotated[int, typer.Option()] = 0,
+    eval_seed: Annotated[int, typer.Option(help="seed of the evaluation build (synthetic: held-out trajectories)")] = 1,
+    device: Annotated[str, typer.Option()] = "auto",
+    workers: Annotated[Optional[int], typer.Option(help="build processes")] = None,
+    quiet: Annotated[bool, typer.Option()] = False,
+):
+    """Pre-train on each matcher's correspondences, fine-tune and evaluate the same way: the outlier-level
+    table (ablation.md / .json / .parquet, ablation_auc5.png). Finished cells are reused."""
+    from dcorr.pipelines.ablate import AblateConf, main as run
+    from dcorr.pipelines.build import BuildError
+
+    settings = tuple(s.strip() for s in matchers.split(",") if s.strip())
+    conf = AblateConf(tuple(source), settings, tuple(finetune_source), tuple(eval_source), steps=steps,
+                      finetune_steps=finetune_steps, encoder=encoder, channels=channels, batch=batch, num_kept=num_kept,
+                      num_corr=num_corr, max_pairs=max_pairs, seed=seed, eval_seed=eval_seed, device=device,
+                      workers=workers)
+    try:
+        md = run(conf, out, quiet=quiet)
+    except (BuildError, ValueError, RuntimeError, FileNotFoundError) as e:
+        _fail(str(e))
+    typer.echo(md.read_text())
+    typer.echo(f"{md}")

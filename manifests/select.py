@@ -1,0 +1,113 @@
+"""Subsets without rebuilding: a selection over the Parquet manifests → (shard, key) lists the
+trainer's loader reads (`--select EXPR`, or a subset file written by `dcorr select --out`).
+
+EXPR is `;`-separated clauses:
+  domain=indoor,outdoor    matcher=sift-nn    source_kind=video    label_kind=epipolar    filter=ransac
+  outlier_gt=0.2:0.9       outlier_est=:0.5   n_kept=100:          (ranges LO:HI, inclusive, either side open)
+  count=1000               seed=0             (a seeded draw of COUNT pairs)
+Only `ok` pairs are selectable. The draw orders pairs by a hash of (seed, pair key), so for one filter
+and seed, count=1000 ⊂ count=2000 ⊂ …: nested subsets for scale studies, at no rebuild cost.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.dataset as ds
+
+SET_FIELDS = ("domain", "matcher", "source", "source_kind", "label_kind", "filter")
+RANGE_FIELDS = {"outlier_gt": "outlier_ratio_gt", "outlier_est": "outlier_ratio_est", "n_kept": "n_kept",
+                "n_putative": "n_putative"}
+
+
+@dataclass(frozen=True)
+class Selection:
+    sets: tuple[tuple[str, tuple[str, ...]], ...] = ()
+    ranges: tuple[tuple[str, float | None, float | None], ...] = ()
+    count: int | None = None
+    seed: int = 0
+
+
+def parse(expr: str) -> Selection:
+    sets, ranges, count, seed = [], [], None, 0
+    for clause in filter(None, (c.strip() for c in expr.split(";"))):
+        key, eq, val = clause.partition("=")
+        key, val = key.strip(), val.strip()
+        if not eq:
+            raise ValueError(f"--select: {clause!r} is not KEY=VALUE")
+        if key in SET_FIELDS:
+            sets.append((key, tuple(v.strip() for v in val.split(","))))
+        elif key in RANGE_FIELDS:
+            lo, colon, hi = val.partition(":")
+            if not colon:
+                raise ValueError(f"--select: {key} takes a range LO:HI, got {val!r}")
+            ranges.append((key, float(lo) if lo else None, float(hi) if hi else None))
+        elif key == "count":
+            count = int(val)
+        elif key == "seed":
+            seed = int(val)
+        else:
+            raise ValueError(f"--select: unknown key {key!r}; known: {', '.join([*SET_FIELDS, *RANGE_FIELDS, 'count', 'seed'])}")
+    return Selection(tuple(sets), tuple(ranges), count, seed)
+
+
+def _rank(keys: list[str], seed: int) -> np.ndarray:
+    """A per-key pseudo-random rank, independent of the other keys (so draws nest)."""
+    return np.array([int.from_bytes(hashlib.blake2b(f"{seed}:{k}".encode(), digest_size=8).digest(), "little")
+                     for k in keys], dtype=np.uint64)
+
+
+def select(roots: list[str | Path], sel: Selection) -> pa.Table:
+    """Rows (root, shard, pair_key, …) of the selected ok pairs, across datasets."""
+    tables = []
+    for root in roots:
+        root = Path(root)
+        if not (root / "manifests").is_dir():
+            raise FileNotFoundError(f"{root}: no manifests/ (--select needs dataset folders)")
+        expr = pc.field("status") == "ok"
+        for key, vals in sel.sets:
+            expr &= pc.field(key).isin(list(vals))
+        for key, lo, hi in sel.ranges:
+            col = pc.field(RANGE_FIELDS[key])
+            if lo is not None:
+                expr &= col >= lo
+            if hi is not None:
+                expr &= col <= hi
+        cols = ["pair_key", "shard", "domain", "matcher", "source", "outlier_ratio_gt", "outlier_ratio_est"]
+        t = ds.dataset(str(root / "manifests"), format="parquet").to_table(columns=cols, filter=expr)
+        tables.append(t.append_column("root", pa.array([str(root.resolve())] * len(t), pa.string())))
+    t = pa.concat_tables(tables) if tables else pa.table({})
+    if sel.count is not None and len(t) > sel.count:
+        ids = [f"{r}/{k}" for r, k in zip(t["root"].to_pylist(), t["pair_key"].to_pylist())]
+        order = np.argsort(_rank(ids, sel.seed), kind="stable")[:sel.count]
+        t = t.take(pa.array(np.sort(order)))
+    return t
+
+
+def write_subset(roots, sel: Selection, out: Path, expr: str = "") -> dict:
+    """A subset file: the selection, and per shard path the keys to read."""
+    t = select(roots, sel)
+    by_shard: dict[str, list[str]] = {}
+    for root, shard, key in zip(t["root"].to_pylist(), t["shard"].to_pylist(), t["pair_key"].to_pylist()):
+        by_shard.setdefault(os.path.join(root, "shards", shard), []).append(key)
+    doc = {"format": "dcorr-subset/1", "expr": expr, "selection": asdict(sel), "datasets": [str(r) for r in roots],
+           "pairs": len(t), "shards": {k: sorted(v) for k, v in sorted(by_shard.items())}}
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_suffix(out.suffix + ".tmp")
+    tmp.write_text(json.dumps(doc, indent=1))
+    os.replace(tmp, out)
+    return doc
+
+
+def read_subset(path: str | Path) -> dict[str, frozenset[str]]:
+    doc = json.loads(Path(path).read_text())
+    if doc.get("format") != "dcorr-subset/1":
+        raise ValueError(f"{path}: not a dcorr subset file")
+    return {url: frozenset(keys) for url, keys in doc["shards"].items()}
