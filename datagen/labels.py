@@ -149,7 +149,7 @@ def homography_error(corr: np.ndarray, H: np.ndarray) -> np.ndarray:
 
 @dataclass
 class Labels:
-    kind: str  # 'reprojection' | 'epipolar' | 'homography'
+    kind: str  # 'reprojection' | 'epipolar' | 'homography' | 'disparity'
     err: np.ndarray  # (N,) error of `kind` (NaN = unlabelled)
     inlier: np.ndarray  # (N,) bool
     labelled: np.ndarray  # (N,) bool
@@ -162,6 +162,11 @@ def label_pair(corr, f0, f1) -> tuple[Labels | None, dict]:
         err = disparity_error(corr, f0.disparity)
         lab = ~np.isnan(err)
         return Labels("disparity", err, lab & (err < REPROJ_TH_PX), lab, None), {}
+    if f0.extra.get("H") is not None and f1.extra.get("H") is not None and (f0.pose is None or f1.pose is None):
+        H = f1.extra["H"] @ np.linalg.inv(f0.extra["H"])  # frame 0 → reference → frame 1
+        H = H / H[2, 2] if abs(H[2, 2]) > 1e-12 else H
+        err = homography_error(corr, H)
+        return Labels("homography", err, err < HOMOGRAPHY_TH_PX, np.ones(len(err), bool), None), {"H": H.tolist()}
     if f0.pose is None or f1.pose is None or f0.K is None or f1.K is None:
         return None, {}
     R, t = relative_pose(f0.pose, f1.pose)

@@ -91,6 +91,8 @@ def process_pair(matched, conf: UnitConf, unit: Unit, key: str, f0, f1):
             arrays["gt_err"] = labels.epi.astype(np.float32)
         if labels.kind == "reprojection":
             arrays["gt_reproj"] = labels.err.astype(np.float32)
+        elif labels.kind in ("homography", "disparity"):
+            arrays["gt_px"] = labels.err.astype(np.float32)  # transfer / disparity error in pixels
         lab, inlier, kept = labels.labelled, labels.inlier, res.kept
         n_lab = int(lab.sum())
         row.update(n_labelled=n_lab, label_kind=labels.kind)

@@ -6,6 +6,7 @@ A sample (one per ok pair, in the unit's shard) holds:
   score.npy  float32 (N,)    matcher confidence, higher = better
   gt_err.npy float32 (N,)    symmetric epipolar distance on normalised coords (when pose known)
   gt_reproj.npy float32 (N,) reprojection error in px, NaN unlabelled, inf occluded (when depth known)
+  gt_px.npy     float32 (N,) homography transfer / disparity error in px (homography / disparity GT)
   meta.json  sizes, K1/K2, source, frames, timestamps, matcher/filter conf, resize, GT pose, normalisation
 """
 from __future__ import annotations

@@ -248,3 +248,33 @@ def test_hdf5_dump_round_trips_to_shards(tmp_path):
     assert len(r) == 3 and all(x["label_kind"] == "epipolar" for x in r)
     assert r[0]["outlier_ratio_gt"] == pytest.approx(1 - (want[int(r[0]["frame0"])]["ys"] < 1e-4).mean())
     assert dcorr("verify", str(out)).returncode == 0
+
+
+def test_homography_only_gt_gives_transfer_error_labels(tmp_path):
+    """Planar frames with only per-frame homographies (HPatches style, no pose): label_kind
+    homography, gt_px = transfer error, checked against the scene's exact homography."""
+    from helpers import plane_homography
+
+    sc = synthetic.SCENES["plane"]
+    idx = [0, 6, 12]
+    frames = []
+    for k in idx:
+        img, _ = synthetic.render(sc, synthetic.pose(sc, k, 0), 0, k)
+        cv2.imwrite(str(tmp_path / f"f{k}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+        frames.append({"image": f"f{k}.png", "H": plane_homography(0, k).tolist()})
+    frames[2]["H"] = [[1, 0, 0], [0, 1, 0], [0, 0, 0]]  # singular: that frame's pairs get no label
+    doc = {"format": "dcorr-posed/1", "frames": frames, "pairs": [[0, 1], [0, 2]]}
+    (tmp_path / "h.json").write_text(json.dumps(doc))
+    out = tmp_path / "ds"
+    dcorr("build", "--source", str(tmp_path / "h.json"), "--out", str(out), "--quiet", "--matcher", "sift-nn")
+    r = {x["frame1"]: x for x in rows(out)}
+    assert r[1]["label_kind"] == "homography" and r[2]["label_kind"] is None
+    assert "H not a finite invertible" in (r[2]["error"] or "")
+    (s,) = [v for k, v in samples(out).items() if k.endswith("000000-000001")]
+    c = s["corr"].astype(np.float64)
+    H = plane_homography(0, 6)
+    p = np.c_[c[:, :2], np.ones(len(c))] @ H.T
+    ref = np.linalg.norm(p[:, :2] / p[:, 2:] - c[:, 2:], axis=1)
+    np.testing.assert_allclose(s["gt_px"], ref, rtol=1e-4, atol=1e-3)
+    assert r[1]["outlier_ratio_gt"] == pytest.approx(float(np.mean(ref >= 3.0)), abs=1e-6)
+    assert 0.3 < r[1]["outlier_ratio_gt"] < 0.9  # sift-nn on a real texture: many wrong neighbours

@@ -12,6 +12,8 @@ Format `dcorr-posed/1` (paths relative to the JSON file's folder unless absolute
               "depth": "depth/1.png", "depth_scale": 5000, # optional depth image, units per metre (0 = unknown)
               "depth_K": [[...]],                        # optional intrinsics of a depth map of another size
               "disparity": "disp.png", "disparity_scale": 1, # optional left disparity (rectified pairs, 0 = unknown)
+              "H": [[...3×3...]],                        # optional homography reference → this image (planar
+                                                         # scenes, HPatches H_1_k; the reference has I)
               "timestamp": 0.0}],
   "pairs": [[0, 1], ...],                                # optional; else the sequential gap rule
   "fps": null
@@ -116,6 +118,12 @@ def read(path: str, indices: list[int], long_side: int | None):
                         depth=depth, disparity=disp,
                         depth_K=np.asarray(f["depth_K"], np.float64) if f.get("depth_K") is not None and depth is not None else None,
                         dist=np.asarray(f["dist"], np.float64) if f.get("dist") is not None else None)
+        if f.get("H") is not None:
+            H = np.asarray(f["H"], np.float64)
+            if H.shape == (3, 3) and np.all(np.isfinite(H)) and abs(np.linalg.det(H)) > 1e-12:
+                fr.extra["H"] = H
+            else:
+                notes.append("H not a finite invertible 3×3 matrix")
         if notes:
             fr.extra["gt_note"] = "; ".join(notes)
         yield i, fr
