@@ -193,10 +193,11 @@ def weights_list(ctx: typer.Context,
     if as_json:
         typer.echo(json.dumps(rows, indent=1))
         return
-    t = Table("matcher", "file", "present", "path", "source")
+    t = Table("matcher", "file", "present", "source")
     for r in rows:
-        t.add_row(r["matcher"], r["file"], "yes" if r["present"] else "[red]missing[/red]", r["path"], r["source"])
+        t.add_row(r["matcher"], r["file"], "yes" if r["present"] else "[red]missing[/red]", r["source"])
     Console().print(t)
+    typer.echo(f"folder: {Path(rows[0]['path']).parent}  (kornia's cache: $TORCH_HOME/hub/checkpoints)")
 
 
 @weights_app.command("install")

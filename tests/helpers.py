@@ -62,3 +62,21 @@ def synthetic_correspondences(rng, n: int, inlier_ratio: float, max_deg: float =
     inl = rng.random(n) < inlier_ratio
     x2 = np.where(inl[:, None], x2 + rng.normal(0, noise, x2.shape), rng.uniform(x2.min(0), x2.max(0), x2.shape))
     return np.c_[x1, x2], inl, R, t
+
+
+def read_samples(root: Path) -> dict[str, dict]:
+    """Every sample of a dataset's shards, decoded with plain tarfile + numpy (independent of dcorr's
+    loader): key → {member name without extension: array or dict}."""
+    import io
+    import json
+    import tarfile
+
+    out: dict[str, dict] = {}
+    for tar in sorted((Path(root) / "shards").glob("*.tar")):
+        with tarfile.open(tar) as tf:
+            for m in tf:
+                key, _, ext = m.name.partition(".")
+                data = tf.extractfile(m).read()
+                out.setdefault(key, {})[ext.rsplit(".", 1)[0]] = (
+                    np.load(io.BytesIO(data), allow_pickle=False) if ext.endswith("npy") else json.loads(data))
+    return out

@@ -2,9 +2,7 @@
 ScanNet / HDF5 paths; bad geometry gives no label, never a wrong one."""
 from __future__ import annotations
 
-import io
 import json
-import tarfile
 from pathlib import Path
 
 import cv2
@@ -15,23 +13,14 @@ import pytest
 
 from dcorr.datagen import labels
 from dcorr.datagen.sources import synthetic
-from helpers import dcorr
+from helpers import dcorr, read_samples
 
 
 def rows(root: Path) -> list[dict]:
     return ds.dataset(str(root / "manifests")).to_table().to_pylist()
 
 
-def samples(root: Path) -> dict[str, dict]:
-    out: dict[str, dict] = {}
-    for tar in sorted((root / "shards").glob("*.tar")):
-        with tarfile.open(tar) as tf:
-            for m in tf:
-                key, _, ext = m.name.partition(".")
-                data = tf.extractfile(m).read()
-                out.setdefault(key, {})[ext.rsplit(".", 1)[0]] = (
-                    np.load(io.BytesIO(data), allow_pickle=False) if ext.endswith("npy") else json.loads(data))
-    return out
+samples = read_samples
 
 
 def true_and_planted(scene_name: str, i: int, j: int, n: int = 600, seed: int = 0):

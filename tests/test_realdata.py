@@ -6,7 +6,7 @@ from collections import Counter
 import pyarrow.dataset as ds
 import pytest
 
-from helpers import dcorr
+from helpers import dcorr, read_samples
 
 pytestmark = pytest.mark.realdata
 
@@ -56,22 +56,6 @@ def test_chessboard_folder_builds_as_sequence_and_exhaustive(shared_data, tmp_pa
 
 # --- ground truth on real data (issue 3) ---------------------------------------------------------
 
-def _samples(root):
-    import io, json, tarfile
-
-    import numpy as np
-
-    out = {}
-    for tar in sorted((root / "shards").glob("*.tar")):
-        with tarfile.open(tar) as tf:
-            for m in tf:
-                key, _, ext = m.name.partition(".")
-                data = tf.extractfile(m).read()
-                out.setdefault(key, {})[ext.rsplit(".", 1)[0]] = (
-                    np.load(io.BytesIO(data), allow_pickle=False) if ext.endswith("npy") else json.loads(data))
-    return out
-
-
 def _chessboard_reference(corr, gt):
     """The test's own epipolar check: cv2.undistortPoints (not dcorr's code), E = [t]x R, float64."""
     import cv2
@@ -102,7 +86,7 @@ def test_chessboard_rig_outlier_ratio_matches_reference(shared_data, tmp_path, m
     out, rows = build(tmp_path, posed, extra=["--matcher", matcher])
     ok = [r for r in rows if r["status"] == "ok"]
     assert len(ok) >= 10, Counter(r["status"] for r in rows)
-    smp = _samples(out)
+    smp = read_samples(out)
     ratios, precs = [], []
     for r in ok:
         s = smp[r["pair_key"]]
@@ -133,7 +117,7 @@ def test_aloe_disparity_outlier_ratio_matches_reference(shared_data, tmp_path):
     for matcher in ("sift-nn", "sift-ratio"):
         out, rows = build(tmp_path / matcher, posed, extra=["--matcher", matcher])
         (r,) = [r for r in rows if r["status"] == "ok"]
-        (s,) = _samples(out).values()
+        (s,) = read_samples(out).values()
         disp = cv2.imread(str(d / "aloeGT.png"), cv2.IMREAD_UNCHANGED).astype(np.float64)
         c = s["corr"].astype(np.float64)
         xi, yi = np.rint(c[:, 0]).astype(int), np.rint(c[:, 1]).astype(int)

@@ -12,12 +12,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
 from dcorr.model.data import LoaderConf, make_pipeline
 from dcorr.model.train import TrainConf, load_checkpoint, train
 from dcorr.model.corrmae import CorrMAEConf
-from dcorr.model.pruner import PrunerConf
 from helpers import dcorr
 
 SMALL = ["--stride", "5", "--gaps", "5,10,20", "--quiet", "--workers", "2"]
