@@ -188,11 +188,13 @@ def colmap_to_posed(model_dir: str | Path, images_dir: str | Path, out: Path, mi
     return stats
 
 
-def run_sfm(images: list[Path], work: Path, sequential: bool = False) -> tuple[Path, Path, dict]:
+def run_sfm(images: list[Path], work: Path, sequential: bool = False, quiet: bool = False) -> tuple[Path, Path, dict]:
     """pycolmap SIFT extraction, exhaustive (or sequential) matching and incremental mapping on CPU.
     Returns (model folder of the largest reconstruction, images folder, stats)."""
     import pycolmap
 
+    if quiet:  # COLMAP logs every step through glog on stderr
+        pycolmap.logging.minloglevel = pycolmap.logging.WARNING
     work = Path(work)
     img_dir = work / "images"
     if work.exists():

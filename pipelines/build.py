@@ -73,7 +73,7 @@ def validate(conf: BuildConf) -> BuildConf:
     return replace(conf, unit=replace(conf.unit, matcher=replace(conf.unit.matcher, name=name)))
 
 
-def plan(conf: BuildConf, out: Path, first: int = 0) -> tuple[list[Unit], list[tuple[Unit, str, str]]]:
+def plan(conf: BuildConf, out: Path, first: int = 0, quiet: bool = False) -> tuple[list[Unit], list[tuple[Unit, str, str]]]:
     """Units to run, plus sources that failed to plan (unit, status, error). Cheap: no decoding.
     first: index of this part's first source (source ids stay unique across a mixture's parts)."""
     units, failed = [], []
@@ -85,7 +85,7 @@ def plan(conf: BuildConf, out: Path, first: int = 0) -> tuple[list[Unit], list[t
             continue
         try:
             if conf.sfm and spec.kind in ("images", "video"):
-                spec = _sfm_source(spec, sid, out, conf)
+                spec = _sfm_source(spec, sid, out, conf, quiet)
             if spec.kind == "colmap":  # → a posed JSON with covisibility pairs, kept beside the dataset
                 from dcorr.datagen.importers import colmap_to_posed
 
@@ -116,7 +116,7 @@ def plan(conf: BuildConf, out: Path, first: int = 0) -> tuple[list[Unit], list[t
     return units, failed
 
 
-def _sfm_source(spec: SourceSpec, sid: str, out: Path, conf: BuildConf) -> SourceSpec:
+def _sfm_source(spec: SourceSpec, sid: str, out: Path, conf: BuildConf, quiet: bool = False) -> SourceSpec:
     """Run (or reuse) pycolmap SfM for an image folder or video; returns a colmap spec."""
     from dcorr.datagen.importers import run_sfm, video_frames
 
@@ -124,11 +124,11 @@ def _sfm_source(spec: SourceSpec, sid: str, out: Path, conf: BuildConf) -> Sourc
     done = work / "model.json"
     if done.exists():
         info = json.loads(done.read_text())
-        return SourceSpec("colmap", info["model"], (info["images"],))
+        return SourceSpec("colmap", info["model"], (info["images_dir"],))
     frames = ([Path(f) for f in spec.files] if spec.kind == "images"
               else video_frames(Path(spec.path), out / "sfm" / f"{sid}-frames", conf.sfm_stride))
-    model, images, stats = run_sfm(frames, work, sequential=spec.kind == "video")
-    done.write_text(json.dumps({"model": str(model), "images": str(images), **stats}))
+    model, images, stats = run_sfm(frames, work, sequential=spec.kind == "video", quiet=quiet)
+    done.write_text(json.dumps({**stats, "model": str(model), "images_dir": str(images)}))
     return SourceSpec("colmap", str(model), (str(images),))
 
 
@@ -167,7 +167,7 @@ def main(conf: BuildConf | Mixture, out: Path, workers: int | None = None, overw
     shutil.rmtree(out / ".tmp", ignore_errors=True)  # leftovers of a killed run: never visible, always redone
     tasks, weights, first = [], {}, 0
     for part in parts:
-        units, failed = plan(part, out, first)
+        units, failed = plan(part, out, first, quiet)
         first += len(discover(list(part.sources)))
         for unit, status, error in failed:
             if not unit_done(out, unit.name):

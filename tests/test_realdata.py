@@ -166,3 +166,24 @@ def test_learned_matchers_on_the_chessboard_rig(shared_data, tmp_path):
     for m in ("xfeat-lighterglue", "lightglue-disk"):
         assert res[m][0] < 0.2 and res[m][0] < res["sift-ratio"][0] - 0.2 < res["sift-nn"][0] - 0.4, res
         assert res[m][1] > res["sift-ratio"][1], res
+
+
+def test_sfm_build_labels_a_real_video_and_resumes(shared_data, tmp_path):
+    """`--sfm` on visp_cube: pycolmap registers the sampled frames; pairs get epipolar GT from it.
+    Measured: 8/8 registered, 0.21 px mean reprojection error, sift-nn GT outliers ≈ 0.57, MAGSAC kept
+    precision ≈ 0.98."""
+    import json
+
+    import numpy as np
+
+    src = shared_data / "videos" / "visp_cube.mp4"
+    out, rows = build(tmp_path, src, extra=["--sfm"])
+    (model,) = (out / "sfm").glob("*/model.json")
+    st = json.loads(model.read_text())
+    assert st["registered"] >= 6 and st["mean_reprojection_error_px"] < 1.0, st
+    ok = [r for r in rows if r["status"] == "ok"]
+    assert len(ok) >= 20 and all(r["label_kind"] == "epipolar" for r in ok)
+    assert 0.3 < np.mean([r["outlier_ratio_gt"] for r in ok]) < 0.9
+    assert np.median([r["kept_precision_gt"] for r in ok]) > 0.9
+    _, again = build(tmp_path, src, extra=["--sfm"])  # resume: reuses the reconstruction
+    assert sorted(r["pair_key"] for r in again) == sorted(r["pair_key"] for r in rows)
