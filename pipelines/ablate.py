@@ -200,15 +200,18 @@ def _plot(path: Path, rows: list[dict]) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
-    pts = [r for r in rows if r["input_outlier_gt"] is not None]
-    ax.plot([100 * r["input_outlier_gt"] for r in pts], [100 * r["auc5"] for r in pts], "o-")
-    for r in pts:
-        ax.annotate(r["setting"], (100 * r["input_outlier_gt"], 100 * r["auc5"]), fontsize=8)
+    fig, ax = plt.subplots(figsize=(7, 4.5), dpi=100)
+    pts = sorted((r for r in rows if r["input_outlier_gt"] is not None), key=lambda r: r["input_outlier_gt"])
+    xs = [100 * r["input_outlier_gt"] for r in pts]
     base = [r for r in rows if r["setting"] == BASELINE]
-    if base:
-        ax.axhline(100 * base[0]["auc5"], ls="--", c="grey", label="no pre-training")
-        ax.legend()
+    for key, style, label in (("auc5", "o-", "weighted 8-point"), ("auc5_ransac", "s--", "RANSAC on kept")):
+        line, = ax.plot(xs, [100 * r[key] for r in pts], style, label=label)
+        if base:
+            ax.axhline(100 * base[0][key], ls=":", c=line.get_color(), label=f"no pre-training ({label})")
+    for k, r in enumerate(pts):  # alternate label heights: nearby outlier levels would overlap
+        ax.annotate(r["setting"], (xs[k], 100 * r["auc5_ransac"]), textcoords="offset points",
+                    xytext=(3, 8 if k % 2 else -12), fontsize=7)
+    ax.legend(fontsize=7)
     ax.set_xlabel("pre-training input outlier ratio (GT) %")
     ax.set_ylabel("AUC@5° %")
     ax.set_title("CorrMAE pre-training input vs downstream pose AUC")
