@@ -22,8 +22,12 @@ _MODELS: dict[tuple, object] = {}  # one model set per process and config: units
 
 
 def pick_device(name: str):
+    import os
+
     import torch
 
+    if os.environ.get("OMP_NUM_THREADS", "").isdigit():  # build workers: one thread each, one process per core
+        torch.set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if name.startswith("cuda") and not torch.cuda.is_available():
