@@ -180,6 +180,7 @@ def train(conf: TrainConf, quiet: bool = False) -> Path:
     lconf = replace(conf.loader, seed=conf.seed)
     per_epoch = lconf.epoch_batches
     metrics = open(out / f"metrics{'' if rank == 0 else f'.rank{rank}'}.jsonl", "a")
+    tb = _tensorboard(out / "tb") if rank == 0 else None
     (out / "config.json").write_text(json.dumps({"train": _jsonable(conf), "dcorr_version": dcorr_version()},
                                                 indent=2))
     stop_at = conf.steps if conf.max_steps_this_run is None else min(conf.steps, step + conf.max_steps_this_run)
@@ -215,6 +216,10 @@ def train(conf: TrainConf, quiet: bool = False) -> Path:
                 if step % conf.log_every == 0:
                     metrics.write(json.dumps(rec) + "\n")
                     metrics.flush()
+                    if tb is not None:
+                        for k, v in rec.items():
+                            if k != "step" and isinstance(v, (int, float)):
+                                tb.add_scalar(f"{conf.kind}/{k}", v, step)
                 sps = n_samples * world / (time.perf_counter() - t0)
                 bar.update(task, completed=step, loss=f"{rec['loss']:.4f}", sps=f"{sps:.1f}")
                 if step % conf.save_every == 0 or step == stop_at:
@@ -225,8 +230,19 @@ def train(conf: TrainConf, quiet: bool = False) -> Path:
                 raise RuntimeError(f"no usable samples in {list(lconf.shards)} for {conf.kind} "
                                    f"(skips: {getattr(getattr(loader, 'dcorr_transform', None), 'skips', {})})")
     metrics.close()
+    if tb is not None:
+        tb.close()
     (out / f"shards_seen{'' if rank == 0 else f'.rank{rank}'}.json").write_text(json.dumps(sorted(seen_urls)))
     return last
+
+
+def _tensorboard(path: Path):
+    """A TensorBoard writer when the `tensorboard` package is installed (optional); else None."""
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        return None
+    return SummaryWriter(str(path))
 
 
 def _save(path, model, opt, sched, step, conf, rank, world) -> None:

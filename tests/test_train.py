@@ -109,6 +109,19 @@ def test_resume_is_exact(shards, tmp_path):
         assert a["loss"] == pytest.approx(b["loss"], rel=1e-6, abs=1e-9), (a, b)
 
 
+def test_tensorboard_scalars_when_installed(shards, tmp_path):
+    pytest.importorskip("tensorboard", reason="tensorboard is optional (pip install tensorboard)")
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    conf = TrainConf(kind="pretrain", out=str(tmp_path / "run"), mae=CorrMAEConf(channels=16), steps=4, warmup=1,
+                     loader=LoaderConf(shards=(str(shards["train"]),), mode="pretrain", n=64, batch=4, epoch_batches=5))
+    train(conf, quiet=True)
+    ea = EventAccumulator(str(tmp_path / "run" / "tb"))
+    ea.Reload()
+    got = [e.value for e in ea.Scalars("pretrain/loss")]
+    assert got == pytest.approx([r["loss"] for r in losses(tmp_path / "run")], rel=1e-6)
+
+
 def test_ddp_two_ranks_on_cpu_see_different_shards(shards, tmp_path):
     run = tmp_path / "ddp"
     torchrun = Path(sys.executable).with_name("torchrun")
