@@ -106,9 +106,12 @@ def test_loftr_plumbing_with_random_weights(frames):
                      random_weights=True)
     fa, fb = (m.features(f) for f in frames)
     assert fa["size"] == (320, 240) and fa["maps"]["coarse"].shape[-2:] == (30, 40)
-    single = m.match(fa, fb)
-    batched = m.match_batch([(fa, fb), (fb, fa)])
-    np.testing.assert_array_equal(single[0], batched[0][0])
+    single, back = m.match(fa, fb), m.match(fb, fa)
+    m.batched = lambda: True  # the CUDA path on CPU: equal-size pairs in one forward, split by batch index
+    batched = m.match_batch([(fa, fb), (fb, fa), (fa, fb)])
+    for one, many in ((single, batched[0]), (back, batched[1]), (single, batched[2])):
+        assert len(one[0]) == len(many[0])
+        np.testing.assert_allclose(one[0], many[0], atol=1e-3)
     corr, score = single
     assert corr.dtype == np.float32 and corr.shape[1] == 4 and len(corr) == len(score) <= 300
     w, h = frames[0].orig_size
@@ -135,7 +138,13 @@ def test_xfeat_features_reused_and_batch_equals_single(frames):
     m = make_matcher(MatcherConf(name="xfeat-lighterglue", device="cpu"))
     fa, fb = (m.features(f) for f in frames)
     assert m.features(frames[0]).kpts.shape == fa.kpts.shape  # deterministic per frame
-    one = m.match(fa, fb)
+    one, back = m.match(fa, fb), m.match(fb, fa)
     two = m.match_batch([(fa, fb), (fa, fb)])
     np.testing.assert_array_equal(one[0], two[1][0])
     assert len(one[0]) > 300
+    if len(fa.kpts) == len(fb.kpts):  # the CUDA path on CPU: equal keypoint counts share one forward
+        m.batched = lambda: True
+        many = m.match_batch([(fa, fb), (fb, fa)])
+        for ref, got in ((one, many[0]), (back, many[1])):
+            same = (got[0][:, None, :] == ref[0][None, :, :]).all(-1).any(1).mean()
+            assert abs(len(got[0]) - len(ref[0])) <= 3 and same > 0.99

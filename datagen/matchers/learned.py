@@ -144,6 +144,9 @@ class LightGlueMatcher:
     def match(self, fa, fb):
         return self.match_batch([(fa, fb)])[0]
 
+    def batched(self) -> bool:
+        return self.device.type == "cuda"
+
     def match_batch(self, pairs):
         """Pairs with equal keypoint counts share one forward on CUDA; on CPU each runs alone
         (one process per core is the faster layout there)."""
@@ -157,7 +160,7 @@ class LightGlueMatcher:
             if len(fa.kpts) < 2 or len(fb.kpts) < 2:
                 out[k] = (np.zeros((0, 4), np.float32), np.zeros((0,), np.float32))
                 continue
-            shape = (len(fa.kpts), len(fb.kpts)) if self.device.type == "cuda" else (k,)
+            shape = (len(fa.kpts), len(fb.kpts)) if self.batched() else (k,)
             groups.setdefault(shape, []).append(k)
         for idx in groups.values():
             for chunk in (idx[i:i + max(1, self.conf.batch)] for i in range(0, len(idx), max(1, self.conf.batch))):
@@ -212,6 +215,9 @@ class LoFTRMatcher:
     def match(self, fa, fb):
         return self.match_batch([(fa, fb)])[0]
 
+    def batched(self) -> bool:
+        return self.device.type == "cuda"
+
     def match_batch(self, pairs):
         import torch
 
@@ -220,7 +226,7 @@ class LoFTRMatcher:
         out: list = [None] * len(pairs)
         groups: dict[tuple, list[int]] = {}
         for k, (fa, fb) in enumerate(pairs):
-            shape = (fa["size"], fb["size"]) if self.device.type == "cuda" else (k,)
+            shape = (fa["size"], fb["size"]) if self.batched() else (k,)
             groups.setdefault(shape, []).append(k)
         amp = self.device.type == "cuda"
         for idx in groups.values():
