@@ -457,14 +457,6 @@ def eval_cmd(
     Console().print(tab)
 
 
-def main() -> None:  # python -m dcorr.pipelines.cli
-    app()
-
-
-if __name__ == "__main__":
-    sys.exit(main())
-
-
 @app.command(name="select")
 def select_cmd(
     datasets: Annotated[list[Path], typer.Argument(help="dataset folders")],
@@ -528,3 +520,11 @@ def ablate(
         _fail(str(e))
     typer.echo(md.read_text())
     typer.echo(f"{md}")
+
+
+def main() -> None:  # python -m dcorr.pipelines.cli
+    app()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

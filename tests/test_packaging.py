@@ -33,3 +33,17 @@ def test_bare_names_are_not_importable(bare):
 def test_namespaced_packages_import():
     for name in ("dcorr.datagen", "dcorr.model", "dcorr.pipelines.cli", "dcorr.manifests"):
         importlib.import_module(name)
+
+
+def test_module_entry_point_has_every_command():
+    """`python -m dcorr.pipelines.cli` (what torchrun runs) registers the same commands as `dcorr`."""
+    import subprocess
+    import sys
+
+    from dcorr.pipelines.cli import app
+
+    names = {c.name or c.callback.__name__.replace("_", "-") for c in app.registered_commands}
+    names |= {g.name for g in app.registered_groups}
+    for name in sorted(names):
+        p = subprocess.run([sys.executable, "-m", "dcorr.pipelines.cli", name, "--help"], capture_output=True, text=True)
+        assert p.returncode == 0, (name, p.stderr[-500:])
