@@ -10,6 +10,7 @@ is deliberately *not* set: in webdataset 1.0.x it also refuses every local path 
 """
 from __future__ import annotations
 
+import functools
 import glob
 import io
 import json
@@ -93,30 +94,30 @@ def shard_weights(urls: list[str]) -> list[float] | None:
     (shards not in a dcorr dataset folder, or no weights other than 1)."""
     import re
 
-    import pyarrow.dataset as pads
-
-    roots: dict[str, dict] = {}
-    out = []
+    out, any_weight = [], False
     for u in urls:
         p = Path(u)
-        root = p.parent.parent
-        if p.parent.name != "shards" or not (root / "dataset.json").exists():
+        if p.parent.name != "shards" or not (p.parent.parent / "dataset.json").exists():
             return None
-        if str(root) not in roots:
-            sw = json.loads((root / "dataset.json").read_text()).get("source_weights") or {}
-            t = pads.dataset(str(root / "manifests"), format="parquet").to_table(
-                columns=["shard"], filter=pads.field("status") == "ok")
-            counts: dict[str, int] = {}
-            for name in t["shard"].to_pylist():
-                counts[name] = counts.get(name, 0) + 1
-            roots[str(root)] = {"weights": sw, "counts": counts}
-        info = roots[str(root)]
+        weights, counts = _dataset_weights(str(p.parent.parent))
+        any_weight |= any(w != 1.0 for w in weights.values())
         m = re.match(r"^(.*)-u\d{5}-\d{3}\.tar$", p.name)
-        w = info["weights"].get(m.group(1), 1.0) if m else 1.0
-        out.append(w * info["counts"].get(p.name, 0))
-    if not any(w != 1.0 for r in roots.values() for w in r["weights"].values()):
-        return None  # plain dataset: keep the uniform draw (byte-for-byte the old behaviour)
-    return out
+        out.append((weights.get(m.group(1), 1.0) if m else 1.0) * counts.get(p.name, 0))
+    return out if any_weight else None  # plain dataset: keep the uniform draw
+
+
+@functools.lru_cache(maxsize=64)
+def _dataset_weights(root: str) -> tuple[dict, dict]:
+    """(source id → weight, shard name → ok pairs) of one dataset; read once per process, not per epoch."""
+    import pyarrow.dataset as pads
+
+    sw = json.loads((Path(root) / "dataset.json").read_text()).get("source_weights") or {}
+    t = pads.dataset(str(Path(root) / "manifests"), format="parquet").to_table(
+        columns=["shard"], filter=pads.field("status") == "ok")
+    counts: dict[str, int] = {}
+    for name in t["shard"].to_pylist():
+        counts[name] = counts.get(name, 0) + 1
+    return sw, counts
 
 
 def shard_stream(urls: list[str], conf: LoaderConf, epoch: int, weights: list[float] | None = None):

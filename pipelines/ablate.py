@@ -58,8 +58,7 @@ def _build(out: Path, sources, matcher: str, filt: str, conf: AblateConf, seed: 
     from .build import main
     from .spec import make_conf
 
-    bconf = make_conf(sources, matcher=matcher, filter=filt, max_pairs=conf.max_pairs, seed=seed,
-                      device=conf.device if conf.device != "auto" else "auto")
+    bconf = make_conf(sources, matcher=matcher, filter=filt, max_pairs=conf.max_pairs, seed=seed, device=conf.device)
     main(bconf, out, workers=conf.workers, quiet=quiet)  # resumes / reuses a finished build
     return out
 

@@ -79,8 +79,10 @@ def build(
     except BuildError as e:
         _fail(str(e))
     parts = getattr(conf, "parts", (conf,))
-    if workers is None and any(p.unit.matcher.name not in ("sift-nn", "sift-ratio", "sift-mutual")
-                               and p.unit.matcher.device != "cpu" for p in parts):
+    from dcorr.datagen.matchers import LEARNED, resolve
+
+    if workers is None and any(resolve(p.unit.matcher.name) in LEARNED and p.unit.matcher.device != "cpu"
+                               for p in parts):
         import torch
 
         workers = 1 if torch.cuda.is_available() else None  # one process owns the GPU and batches pairs

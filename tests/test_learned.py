@@ -12,7 +12,7 @@ import pytest
 
 from dcorr.datagen import weights as W
 from dcorr.datagen.frames import make_frame
-from dcorr.datagen.matchers import MatcherConf, make_matcher, resolve
+from dcorr.datagen.matchers import LEARNED, MatcherConf, make_matcher, resolve
 from dcorr.datagen.sources import synthetic
 from helpers import dcorr
 
@@ -41,7 +41,7 @@ def frames():
 
 def test_aliases_follow_the_card():
     assert resolve("loftr") == "loftr-outdoor" and resolve("lightglue") == "lightglue-disk"
-    assert set(W.MATCHER_FILES) <= {resolve(m) for m in W.MATCHER_FILES}
+    assert LEARNED == set(W.MATCHER_FILES)  # every learned matcher has its weight files listed
 
 
 def test_missing_weights_fail_at_once_naming_file_and_path(tmp_path):

@@ -67,6 +67,28 @@ def to_original(p, s) -> np.ndarray:
     return ((p + 0.5) / np.asarray(s, np.float32) - 0.5).astype(np.float32)
 
 
+def batches(keys: list, batched: bool, size: int):
+    """Index chunks of at most `size` pairs sharing a shape key (batched), or one pair each."""
+    groups: dict = {}
+    for k, key in enumerate(keys):
+        if key is not None:  # None: nothing to match
+            groups.setdefault(key if batched else k, []).append(k)
+    size = max(1, size)
+    for idx in groups.values():
+        yield from (idx[i:i + size] for i in range(0, len(idx), size))
+
+
+class _Batched:
+    """match() is match_batch() of one pair; CUDA batches pairs of equal shape (on CPU one process
+    per core with one pair at a time is the faster layout)."""
+
+    def match(self, fa, fb):
+        return self.match_batch([(fa, fb)])[0]
+
+    def batched(self) -> bool:
+        return self.device.type == "cuda"
+
+
 @dataclass
 class KeypointFeatures:
     kpts: object  # (n, 2) torch, tensor pixels
@@ -111,7 +133,7 @@ def _extractor(kind: str, path, n: int, device):
     return m.eval().to(device)
 
 
-class LightGlueMatcher:
+class LightGlueMatcher(_Batched):
     """kind: 'disk' | 'aliked' | 'xfeat' (XFeat + LighterGlue)."""
 
     def __init__(self, conf, kind: str, name: str):
@@ -141,48 +163,35 @@ class LightGlueMatcher:
                 kp, desc = f["keypoints"], f["descriptors"]
         return KeypointFeatures(kp.float(), desc.float(), (img.shape[3], img.shape[2]), s)
 
-    def match(self, fa, fb):
-        return self.match_batch([(fa, fb)])[0]
-
-    def batched(self) -> bool:
-        return self.device.type == "cuda"
-
     def match_batch(self, pairs):
-        """Pairs with equal keypoint counts share one forward on CUDA; on CPU each runs alone
-        (one process per core is the faster layout there)."""
+        """Pairs with equal keypoint counts share one LightGlue forward on CUDA."""
         import torch
 
         from . import cap
 
-        out: list = [None] * len(pairs)
-        groups: dict[tuple, list[int]] = {}
-        for k, (fa, fb) in enumerate(pairs):
-            if len(fa.kpts) < 2 or len(fb.kpts) < 2:
-                out[k] = (np.zeros((0, 4), np.float32), np.zeros((0,), np.float32))
-                continue
-            shape = (len(fa.kpts), len(fb.kpts)) if self.batched() else (k,)
-            groups.setdefault(shape, []).append(k)
-        for idx in groups.values():
-            for chunk in (idx[i:i + max(1, self.conf.batch)] for i in range(0, len(idx), max(1, self.conf.batch))):
-                data = {}
-                for side in (0, 1):
-                    fs = [pairs[k][side] for k in chunk]
-                    data[f"image{side}"] = {
-                        "keypoints": torch.stack([f.kpts for f in fs]), "descriptors": torch.stack([f.desc for f in fs]),
-                        "image_size": torch.tensor([f.size for f in fs], dtype=torch.float32, device=self.device)}
-                with torch.inference_mode():
-                    res = self.lightglue(data)
-                for b, k in enumerate(chunk):
-                    fa, fb = pairs[k]
-                    m, sc = res["matches"][b], res["scores"][b]
-                    corr = np.concatenate([to_original(fa.kpts[m[:, 0]], fa.s), to_original(fb.kpts[m[:, 1]], fb.s)], 1)
-                    out[k] = cap(corr, sc.float().cpu().numpy().astype(np.float32), self.conf.num_corr)
+        empty = (np.zeros((0, 4), np.float32), np.zeros((0,), np.float32))
+        out: list = [empty] * len(pairs)
+        keys = [(len(fa.kpts), len(fb.kpts)) if min(len(fa.kpts), len(fb.kpts)) >= 2 else None for fa, fb in pairs]
+        for chunk in batches(keys, self.batched(), self.conf.batch):
+            data = {}
+            for side in (0, 1):
+                fs = [pairs[k][side] for k in chunk]
+                data[f"image{side}"] = {
+                    "keypoints": torch.stack([f.kpts for f in fs]), "descriptors": torch.stack([f.desc for f in fs]),
+                    "image_size": torch.tensor([f.size for f in fs], dtype=torch.float32, device=self.device)}
+            with torch.inference_mode():
+                res = self.lightglue(data)
+            for b, k in enumerate(chunk):
+                fa, fb = pairs[k]
+                m, sc = res["matches"][b], res["scores"][b]
+                corr = np.concatenate([to_original(fa.kpts[m[:, 0]], fa.s), to_original(fb.kpts[m[:, 1]], fb.s)], 1)
+                out[k] = cap(corr, sc.float().cpu().numpy().astype(np.float32), self.conf.num_corr)
         return out
 
 
 # --- LoFTR ------------------------------------------------------------------------------------------
 
-class LoFTRMatcher:
+class LoFTRMatcher(_Batched):
     """Detector-free: per-frame 'features' are LoFTR's backbone maps (coarse + fine), computed once."""
 
     def __init__(self, conf, name: str, random_weights: bool = False):
@@ -212,34 +221,24 @@ class LoFTRMatcher:
             maps = self.model.extract_features(img)
         return {"maps": maps, "size": (img.shape[3], img.shape[2]), "s": s}
 
-    def match(self, fa, fb):
-        return self.match_batch([(fa, fb)])[0]
-
-    def batched(self) -> bool:
-        return self.device.type == "cuda"
-
     def match_batch(self, pairs):
+        """Pairs of equal image sizes share one LoFTR forward on CUDA (fp16 autocast)."""
         import torch
 
         from . import cap
 
         out: list = [None] * len(pairs)
-        groups: dict[tuple, list[int]] = {}
-        for k, (fa, fb) in enumerate(pairs):
-            shape = (fa["size"], fb["size"]) if self.batched() else (k,)
-            groups.setdefault(shape, []).append(k)
         amp = self.device.type == "cuda"
-        for idx in groups.values():
-            for chunk in (idx[i:i + max(1, self.conf.batch)] for i in range(0, len(idx), max(1, self.conf.batch))):
-                data = {f"features{side}": {m: torch.cat([pairs[k][side]["maps"][m] for k in chunk])
-                                            for m in ("coarse", "fine")} for side in (0, 1)}
-                with torch.inference_mode(), torch.autocast(self.device.type, dtype=torch.float16, enabled=amp):
-                    res = self.model(data)
-                bi = res["batch_indexes"]
-                for b, k in enumerate(chunk):
-                    sel = bi == b
-                    fa, fb = pairs[k]
-                    corr = np.concatenate([to_original(res["keypoints0"][sel], fa["s"]),
-                                           to_original(res["keypoints1"][sel], fb["s"])], 1)
-                    out[k] = cap(corr, res["confidence"][sel].float().cpu().numpy(), self.conf.num_corr)
+        for chunk in batches([(fa["size"], fb["size"]) for fa, fb in pairs], self.batched(), self.conf.batch):
+            data = {f"features{side}": {m: torch.cat([pairs[k][side]["maps"][m] for k in chunk])
+                                        for m in ("coarse", "fine")} for side in (0, 1)}
+            with torch.inference_mode(), torch.autocast(self.device.type, dtype=torch.float16, enabled=amp):
+                res = self.model(data)
+            bi = res["batch_indexes"]
+            for b, k in enumerate(chunk):
+                sel = bi == b
+                fa, fb = pairs[k]
+                corr = np.concatenate([to_original(res["keypoints0"][sel], fa["s"]),
+                                       to_original(res["keypoints1"][sel], fb["s"])], 1)
+                out[k] = cap(corr, res["confidence"][sel].float().cpu().numpy(), self.conf.num_corr)
         return out
