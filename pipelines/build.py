@@ -175,6 +175,10 @@ def main(conf: BuildConf | Mixture, out: Path, workers: int | None = None, overw
         weights.update({u.source_id: part.weight for u in units})
         tasks += [(u, part.unit) for u in units if not unit_done(out, u.name)]
     _write_dataset_json(out, conf, done=False, weights=weights)
+    if workers is None and any(p.unit.matcher.name in LEARNED and p.unit.matcher.device != "cpu" for p in parts):
+        import torch
+
+        workers = 1 if torch.cuda.is_available() else None  # one process owns the GPU and batches pairs
     workers = max(1, min(workers or os.cpu_count() or 1, len(tasks) or 1))
     total = sum(len(u.pairs) for u, _ in tasks)
     _execute(tasks, out, workers, total, quiet)

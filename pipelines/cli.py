@@ -78,14 +78,6 @@ def build(
         conf = load_spec(spec, **({"seed": seed} if seed else {})) if spec else make_conf(source, **opts)
     except BuildError as e:
         _fail(str(e))
-    parts = getattr(conf, "parts", (conf,))
-    from dcorr.datagen.matchers import LEARNED, resolve
-
-    if workers is None and any(resolve(p.unit.matcher.name) in LEARNED and p.unit.matcher.device != "cpu"
-                               for p in parts):
-        import torch
-
-        workers = 1 if torch.cuda.is_available() else None  # one process owns the GPU and batches pairs
     try:
         summary = main(conf, out, workers=workers, overwrite=overwrite, quiet=quiet)
     except (SourceError, BuildError, ValueError) as e:
