@@ -188,13 +188,22 @@ def colmap_to_posed(model_dir: str | Path, images_dir: str | Path, out: Path, mi
     return stats
 
 
-def run_sfm(images: list[Path], work: Path, sequential: bool = False, quiet: bool = False) -> tuple[Path, Path, dict]:
+def run_sfm(images: list[Path], work: Path, sequential: bool = False, quiet: bool = False,
+            single_camera: bool | None = None, seed: int = 0) -> tuple[Path, Path, dict]:
     """pycolmap SIFT extraction, exhaustive (or sequential) matching and incremental mapping on CPU.
-    Returns (model folder of the largest reconstruction, images folder, stats)."""
+    Returns (model folder of the largest reconstruction, images folder, stats).
+
+    single_camera (default: = sequential, i.e. video frames) shares one intrinsics model across
+    all images; COLMAP's AUTO mode otherwise gives every EXIF-less frame its own camera, which
+    on Megamind's 24 frames registered anywhere from 2 to 16 images from run to run. The seed
+    goes to COLMAP's global RNG, two-view RANSAC and the mapper, and every stage runs on one
+    thread: with threads, the same seed still gave different keypoints (extraction), different
+    verified pairs now and then (matching) and different bundle-adjustment results (mapping)."""
     import pycolmap
 
     if quiet:  # COLMAP logs every step through glog on stderr
         pycolmap.logging.minloglevel = pycolmap.logging.WARNING
+    single = sequential if single_camera is None else single_camera
     work = Path(work)
     img_dir = work / "images"
     if work.exists():
@@ -203,15 +212,26 @@ def run_sfm(images: list[Path], work: Path, sequential: bool = False, quiet: boo
     for p in images:
         shutil.copy(p, img_dir / Path(p).name)
     db = work / "database.db"
-    pycolmap.extract_features(db, img_dir, device=pycolmap.Device.cpu)
-    (pycolmap.match_sequential if sequential else pycolmap.match_exhaustive)(db, device=pycolmap.Device.cpu)
-    maps = pycolmap.incremental_mapping(db, img_dir, work / "sparse")
+    pycolmap.set_random_seed(seed)
+    mode = pycolmap.CameraMode.SINGLE if single else pycolmap.CameraMode.AUTO
+    extract = pycolmap.FeatureExtractionOptions()
+    extract.num_threads = 1
+    pycolmap.extract_features(db, img_dir, camera_mode=mode, extraction_options=extract,
+                              device=pycolmap.Device.cpu)
+    match, verify = pycolmap.FeatureMatchingOptions(), pycolmap.TwoViewGeometryOptions()
+    match.num_threads, verify.ransac.random_seed = 1, seed
+    (pycolmap.match_sequential if sequential else pycolmap.match_exhaustive)(
+        db, matching_options=match, verification_options=verify, device=pycolmap.Device.cpu)
+    opts = pycolmap.IncrementalPipelineOptions()
+    opts.random_seed, opts.num_threads = seed, 1
+    maps = pycolmap.incremental_mapping(db, img_dir, work / "sparse", options=opts)
     if not maps:
         raise ValueError(f"SfM registered no model from {len(images)} images")
     best = max(maps, key=lambda k: maps[k].num_reg_images())
     model = work / "sparse" / str(best)
     return model, img_dir, {"images": len(images), "registered": maps[best].num_reg_images(),
-                            "mean_reprojection_error_px": float(maps[best].compute_mean_reprojection_error())}
+                            "mean_reprojection_error_px": float(maps[best].compute_mean_reprojection_error()),
+                            "single_camera": single, "seed": seed}
 
 
 def video_frames(video: Path, out_dir: Path, stride: int) -> list[Path]:

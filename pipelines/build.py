@@ -127,7 +127,8 @@ def _sfm_source(spec: SourceSpec, sid: str, out: Path, conf: BuildConf, quiet: b
         return SourceSpec("colmap", info["model"], (info["images_dir"],))
     frames = ([Path(f) for f in spec.files] if spec.kind == "images"
               else video_frames(Path(spec.path), out / "sfm" / f"{sid}-frames", conf.sfm_stride))
-    model, images, stats = run_sfm(frames, work, sequential=spec.kind == "video", quiet=quiet)
+    model, images, stats = run_sfm(frames, work, sequential=spec.kind == "video", quiet=quiet,
+                                   seed=conf.unit.seed)
     done.write_text(json.dumps({**stats, "model": str(model), "images_dir": str(images)}))
     return SourceSpec("colmap", str(model), (str(images),))
 

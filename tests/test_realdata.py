@@ -138,9 +138,13 @@ def test_pycolmap_registers_megamind_frames(shared_data, tmp_path):
     from dcorr.datagen.importers import run_sfm, video_frames
 
     frames = video_frames(shared_data / "videos" / "Megamind.avi", tmp_path / "frames", stride=6)[:24]
-    _, _, st = run_sfm(frames, tmp_path / "sfm", sequential=True)
-    assert st["registered"] >= 4, st
+    _, _, st = run_sfm(frames, tmp_path / "sfm", sequential=True, quiet=True)
+    # one shared camera for video frames: 16 of 24 registered (the frames before the first cut);
+    # with COLMAP's per-image cameras the count wandered between 2 and 16 from run to run
+    assert st["single_camera"] and st["registered"] >= 12, st
     assert 0 < st["mean_reprojection_error_px"] < 2.0, st
+    _, _, again = run_sfm(frames, tmp_path / "sfm2", sequential=True, quiet=True)
+    assert again == st  # same seed, same model (one-threaded mapper)
 
 
 def test_learned_matchers_on_the_chessboard_rig(shared_data, tmp_path):
