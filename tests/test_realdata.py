@@ -174,7 +174,8 @@ def test_learned_matchers_on_the_chessboard_rig(shared_data, tmp_path):
 
 def test_sfm_build_labels_a_real_video_and_resumes(shared_data, tmp_path):
     """`--sfm` on visp_cube: pycolmap registers the sampled frames; pairs get epipolar GT from it.
-    Measured: 8/8 registered, 0.21 px mean reprojection error, sift-nn GT outliers ≈ 0.57, MAGSAC kept
+    Measured: 8/8 registered, 0.24 px mean reprojection error (one shared camera; 0.21 px with
+    per-frame cameras), sift-nn GT outliers ≈ 0.57, MAGSAC kept
     precision ≈ 0.98."""
     import json
 
