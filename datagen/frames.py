@@ -1,10 +1,13 @@
-"""The frame record every source yields, and the small image helpers the stages share."""
+"""The frame record every source yields, and the image helpers the sources share."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
+
+MAX_PIXELS = 1 << 28  # 268 MP: larger headers are refused before decoding (decompression-bomb guard)
+DEFAULT_LONG_SIDE = 1600  # matching resolution cap (px) unless --resize says otherwise (0: none)
 
 
 @dataclass
@@ -53,7 +56,58 @@ def resize_long_side(image: np.ndarray, long_side: int | None) -> tuple[np.ndarr
     return cv2.resize(image, size, interpolation=cv2.INTER_AREA), scale
 
 
-def make_frame(index: int, image: np.ndarray, long_side: int | None, **kw) -> Frame:
+def make_frame(index: int, image: np.ndarray, long_side: int | None, orig_size: tuple[int, int] | None = None,
+               **kw) -> Frame:
+    """orig_size: the file's size when `image` was decoded at a reduced size (JPEG scaling)."""
     h, w = image.shape[:2]
     small, scale = resize_long_side(image, long_side)
-    return Frame(index=index, image=small, orig_size=(w, h), scale=scale, **kw)
+    if orig_size is not None and tuple(orig_size) != (w, h):  # decoded reduced: scale against the file's size
+        scale = max(small.shape[:2]) / max(orig_size)
+    return Frame(index=index, image=small, orig_size=tuple(orig_size or (w, h)), scale=scale, **kw)
+
+
+def image_size(path: str) -> tuple[int, int] | None:
+    """(width, height) from the file header only (Pillow reads no pixels); None if not an image."""
+    from PIL import Image
+
+    try:
+        with Image.open(path) as im:
+            return im.size
+    except Exception:  # noqa: BLE001 - Pillow raises many types for non-images
+        return None
+
+
+def _truncated_jpeg(data: bytes) -> bool:
+    """A JPEG must end with the end-of-image marker (FF D9), allowing trailing padding / trailers
+    after it; libjpeg decodes a cut file to a grey lower half and only warns."""
+    if data[:2] != b"\xff\xd8":
+        return False
+    eoi = data.rfind(b"\xff\xd9")
+    return eoi < 0 or eoi < 0.5 * len(data)
+
+
+_REDUCED = {2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}
+
+
+def load_image(path: str, max_pixels: int | None = MAX_PIXELS, long_side: int | None = None):
+    """RGB uint8 (H, W, 3) of an image file and its original (w, h), or an error string (a skip reason).
+    Refuses headers over max_pixels, truncated JPEGs and undecodable files. With long_side, a JPEG
+    much larger than it is decoded at 1/2, 1/4 or 1/8 scale (libjpeg's own scaling): a 12000×9000
+    photo then never exists in memory at full size."""
+    size = image_size(path)
+    if size is None:
+        return f"unreadable image: {path}"
+    w, h = size
+    if max_pixels and w * h > max_pixels:
+        return f"image {w}×{h} exceeds {max_pixels / 1e6:.0f} MP (decompression-bomb guard): {path}"
+    try:
+        data = np.fromfile(path, np.uint8)
+    except OSError as e:
+        return f"unreadable image: {path} ({e.strerror})"
+    if _truncated_jpeg(data.tobytes()):
+        return f"truncated JPEG (no end-of-image marker): {path}"
+    factor = max([r for r in _REDUCED if long_side and max(w, h) / r >= long_side] or [1])
+    img = cv2.imdecode(data, _REDUCED.get(factor, cv2.IMREAD_COLOR))
+    if img is None:
+        return f"unreadable image: {path}"
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB), (w, h)

@@ -5,8 +5,10 @@
   occlusion check; NaN where depth is unknown (unlabelled, never an outlier), +inf when occluded
 - homography: transfer error in pixels (planar scenes)
 - disparity: rectified pairs with a left disparity map d: error = |(x1 − d, y1) − (x2, y2)| in pixels,
-  NaN where d is unknown
-Keypoints are undistorted first wherever distortion coefficients are known.
+  d interpolated bilinearly at the sub-pixel keypoint, NaN unless all 4 neighbouring pixels are known
+  (keypoints are sub-pixel; a nearest-pixel d adds up to half a pixel times the disparity gradient)
+Keypoints are undistorted first wherever distortion coefficients are known. Thresholds and the
+epipolar distance are the contract's (`dcorr.manifests.geometry`).
 """
 from __future__ import annotations
 
@@ -14,9 +16,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-EPI_TH = 1e-4
-REPROJ_TH_PX = 3.0
-HOMOGRAPHY_TH_PX = 3.0
+from dcorr.manifests.geometry import EPI_TH, PX_TH, REPROJ_TH_PX, essential, skew, sym_epipolar
+
+__all__ = ["EPI_TH", "PX_TH", "REPROJ_TH_PX", "essential", "skew", "sym_epipolar", "label_pair", "Labels"]
 
 
 def relative_pose(T1: np.ndarray, T2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -24,14 +26,6 @@ def relative_pose(T1: np.ndarray, T2: np.ndarray) -> tuple[np.ndarray, np.ndarra
     R = T2[:3, :3] @ T1[:3, :3].T
     t = T2[:3, 3] - R @ T1[:3, 3]
     return R, t
-
-
-def skew(v: np.ndarray) -> np.ndarray:
-    return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
-
-
-def essential(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    return skew(t / np.linalg.norm(t)) @ R
 
 
 def to_normalised(pts: np.ndarray, K: np.ndarray, dist: np.ndarray | None = None) -> np.ndarray:
@@ -52,16 +46,6 @@ def distort(xn: np.ndarray, K: np.ndarray, dist: np.ndarray | None) -> np.ndarra
 
     pts = np.c_[xn, np.ones(len(xn))].reshape(-1, 1, 3)
     return cv2.projectPoints(pts, np.zeros(3), np.zeros(3), K, dist)[0].reshape(-1, 2)
-
-
-def sym_epipolar(x1: np.ndarray, x2: np.ndarray, E: np.ndarray) -> np.ndarray:
-    """Symmetric epipolar distance; x1, x2: (N, 2) normalised coordinates. Float64 throughout."""
-    h1 = np.concatenate([x1, np.ones((len(x1), 1))], 1)
-    h2 = np.concatenate([x2, np.ones((len(x2), 1))], 1)
-    Ex1 = h1 @ E.T
-    Etx2 = h2 @ E
-    num = np.sum(h2 * Ex1, 1) ** 2
-    return num * (1.0 / (Ex1[:, 0] ** 2 + Ex1[:, 1] ** 2 + 1e-15) + 1.0 / (Etx2[:, 0] ** 2 + Etx2[:, 1] ** 2 + 1e-15))
 
 
 def epipolar_error(corr: np.ndarray, K1, K2, R, t, dist1=None, dist2=None) -> np.ndarray:
@@ -135,9 +119,26 @@ def reprojection_error(corr, K1, K2, R, t, depth1, depth2, occ_tol: float = 0.03
     return np.where(np.isnan(e12), e21, np.where(np.isnan(e21), e12, np.maximum(e12, e21))).astype(np.float64)
 
 
+def bilinear(values: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Bilinear interpolation of a map at (N, 2) sub-pixel points (pixel centres at integers);
+    NaN unless all 4 neighbouring pixels are inside and known (finite)."""
+    H, W = values.shape
+    x, y = pts[:, 0].astype(np.float64), pts[:, 1].astype(np.float64)
+    x0, y0 = np.floor(x).astype(np.int64), np.floor(y).astype(np.int64)
+    inside = (x0 >= 0) & (y0 >= 0) & (x0 + 1 < W) & (y0 + 1 < H)
+    out = np.full(len(pts), np.nan)
+    if not inside.any():
+        return out
+    xi, yi, fx, fy = x0[inside], y0[inside], (x - x0)[inside], (y - y0)[inside]
+    v = values.astype(np.float64)
+    a, b, c, d = v[yi, xi], v[yi, xi + 1], v[yi + 1, xi], v[yi + 1, xi + 1]
+    out[inside] = (a * (1 - fx) + b * fx) * (1 - fy) + (c * (1 - fx) + d * fx) * fy  # NaN if any is NaN
+    return out
+
+
 def disparity_error(corr: np.ndarray, disparity: np.ndarray) -> np.ndarray:
-    """Rectified pair: the right point of left pixel (x, y) is (x − d, y). NaN where d is unknown."""
-    d = sample_depth(disparity, corr[:, :2], rel_tol=np.inf)
+    """Rectified pair: the right point of left pixel (x, y) is (x − d, y), d bilinear. NaN where d is unknown."""
+    d = bilinear(disparity, corr[:, :2])
     return np.hypot(corr[:, 2] - (corr[:, 0] - d), corr[:, 3] - corr[:, 1])
 
 
@@ -161,12 +162,12 @@ def label_pair(corr, f0, f1) -> tuple[Labels | None, dict]:
     if f0.disparity is not None:
         err = disparity_error(corr, f0.disparity)
         lab = ~np.isnan(err)
-        return Labels("disparity", err, lab & (err < REPROJ_TH_PX), lab, None), {}
+        return Labels("disparity", err, lab & (err < PX_TH), lab, None), {}
     if f0.extra.get("H") is not None and f1.extra.get("H") is not None and (f0.pose is None or f1.pose is None):
         H = f1.extra["H"] @ np.linalg.inv(f0.extra["H"])  # frame 0 → reference → frame 1
         H = H / H[2, 2] if abs(H[2, 2]) > 1e-12 else H
         err = homography_error(corr, H)
-        return Labels("homography", err, err < HOMOGRAPHY_TH_PX, np.ones(len(err), bool), None), {"H": H.tolist()}
+        return Labels("homography", err, err < PX_TH, np.ones(len(err), bool), None), {"H": H.tolist()}
     if f0.pose is None or f1.pose is None or f0.K is None or f1.K is None:
         return None, {}
     R, t = relative_pose(f0.pose, f1.pose)

@@ -1,18 +1,30 @@
-"""Pair selection: temporal gaps for sequences, seeded exhaustive sampling for unordered collections."""
+"""Pair selection: temporal gaps for sequences, seeded exhaustive sampling for unordered
+collections, and overlap ranges for posed data (the field's standard for ScanNet / MegaDepth-style
+training pairs: a covisibility or reprojection-overlap score within [lo, hi])."""
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
+
+MODES = ("sequential", "exhaustive", "overlap")
 
 
 @dataclass(frozen=True)
 class PairConf:
-    mode: str = "sequential"  # sequential | exhaustive
-    stride: int | None = None  # None: 10 frames at <= 30 fps, 20 above (GIM); 1 for image folders
-    gaps: tuple[int, ...] | None = None  # None: (10, 20, 40) frames at <= 30 fps, doubled above; (1, 2, 4) images
-    max_pairs: int | None = None  # cap, sampled with the seed
-    min_covisible: int = 50  # COLMAP sources: pairs sharing at least this many 3-D points
+    mode: str = field(default="sequential", metadata={"flag": "pairs", "choices": MODES, "help":
+                      "sequential (frame gaps) | exhaustive (all pairs, --max-pairs) | overlap (posed data: --overlap)"})
+    stride: int | None = field(default=None, metadata={"flag": "stride", "min": 1, "help":
+                               "sample every STRIDE frames (default 10 at ≤ 30 fps, 20 above; 1 for image folders)"})
+    gaps: tuple[int, ...] | None = field(default=None, metadata={"flag": "gaps", "min": 1, "help":
+                                         "frame gaps, e.g. 10,20,40 (default by fps: 10,20,40 / 20,40,80; 1,2,4 images)"})
+    max_pairs: int | None = field(default=None, metadata={"flag": "max-pairs", "min": 1,
+                                                          "help": "cap pairs per source (seeded sample)"})
+    min_covisible: int = field(default=50, metadata={"flag": "min-covisible", "min": 1,
+                                                     "help": "COLMAP sources: min shared 3-D points per pair"})
+    overlap: tuple[float, float] = field(default=(0.1, 0.7), metadata={"flag": "overlap", "min": 0.0, "max": 1.0, "help":
+                                         "--pairs overlap: keep pairs whose overlap lies in LO:HI"})
 
 
 def default_stride_gaps(fps: float | None, conf: PairConf) -> tuple[int, tuple[int, ...]]:
@@ -24,23 +36,50 @@ def default_stride_gaps(fps: float | None, conf: PairConf) -> tuple[int, tuple[i
     return stride, gaps
 
 
+def cap(pairs: list, max_pairs: int | None, seed: int) -> list:
+    """At most max_pairs of `pairs`, a seeded sample in the original order."""
+    if max_pairs is None or len(pairs) <= max_pairs:
+        return pairs
+    keep = np.sort(np.random.default_rng(seed).choice(len(pairs), size=max_pairs, replace=False))
+    return [pairs[k] for k in keep]
+
+
+def by_second(pairs) -> list:
+    """Sorted by (j, i), so a streaming worker can match a pair as soon as its second frame arrives."""
+    return sorted(pairs, key=lambda p: (p[1], p[0]))
+
+
 def select_pairs(n_frames: int, fps: float | None, conf: PairConf, seed: int) -> list[tuple[int, int]]:
-    """Pairs (i, j), i < j, sorted by (j, i) so a streaming worker can match a pair as soon as j arrives."""
+    """Pairs (i, j), i < j, sorted by (j, i)."""
     if conf.mode == "exhaustive":
         pairs = [(i, j) for j in range(n_frames) for i in range(j)]
-    elif conf.mode == "sequential":
+    elif conf.mode in ("sequential", "overlap"):  # overlap: candidates from the same gap rule
         stride, gaps = default_stride_gaps(fps, conf)
-        pairs = sorted({(i, i + g) for i in range(0, n_frames, stride) for g in gaps if i + g < n_frames},
-                       key=lambda p: (p[1], p[0]))
+        pairs = by_second({(i, i + g) for i in range(0, n_frames, stride) for g in gaps if i + g < n_frames})
     else:
-        raise ValueError(f"unknown pair mode {conf.mode!r} (sequential | exhaustive)")
-    if conf.max_pairs is not None and len(pairs) > conf.max_pairs:
-        rng = np.random.default_rng(seed)
-        keep = np.sort(rng.choice(len(pairs), size=conf.max_pairs, replace=False))
-        pairs = [pairs[k] for k in keep]
-    return pairs
+        raise ValueError(f"unknown pair mode {conf.mode!r} ({' | '.join(MODES)})")
+    return cap(pairs, conf.max_pairs, seed)
 
 
-def chunk_pairs(pairs: list[tuple[int, int]], unit_pairs: int) -> list[list[tuple[int, int]]]:
+def overlap_candidates(n_frames: int, fps: float | None, conf: PairConf) -> list[tuple[int, int]]:
+    """--pairs overlap without explicit pairs: every pair of the stride-sampled frames."""
+    stride, _ = default_stride_gaps(fps, conf)
+    frames = list(range(0, n_frames, stride))
+    return [(i, j) for b, j in enumerate(frames) for i in frames[:b]]
+
+
+def in_range(candidates: list[tuple[int, int]], score: Callable[[int, int], float | None], lo: float, hi: float,
+             max_pairs: int | None, seed: int) -> list[tuple[tuple[int, int], float]]:
+    """(pair, overlap) for the candidates whose score lies in [lo, hi], capped with the seed."""
+    kept = []
+    for i, j in candidates:
+        s = score(i, j)
+        if s is not None and lo <= s <= hi:
+            kept.append(((i, j), s))
+    kept.sort(key=lambda ps: (ps[0][1], ps[0][0]))
+    return cap(kept, max_pairs, seed)
+
+
+def chunk_pairs(pairs: list, unit_pairs: int) -> list[list]:
     """Split into work units of at most `unit_pairs` consecutive pairs."""
     return [pairs[k:k + unit_pairs] for k in range(0, len(pairs), unit_pairs)]

@@ -1,37 +1,56 @@
 """One work unit: (source, chunk of pairs) → samples + manifest rows, written by the unit itself.
 
-Units are independent and idempotent, so any scheduler (a process pool here) can run them.
+Units are independent and idempotent, so any scheduler (a process pool, Ray) can run them.
 Frames stream in index order; a pair is matched as soon as its second frame arrives, and a frame's
 features are dropped after its last pair, so memory is bounded by the largest gap, not the unit.
+
+Which pairs are kept is decided by the *gate*:
+  gt         the pair has ground truth: too few GT-true putatives (< min_gt_inliers) → too_few_matches,
+             true motion below min_motion_px → static. The filter still runs and is recorded; its
+             failure is a note on the row, never a drop (hard pairs are what a pruning set is for).
+  estimated  no ground truth: the filter's inliers decide (too few → too_few_matches; their median
+             motion → static), as GIM does for videos.
 """
 from __future__ import annotations
 
 import hashlib
 import traceback
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from dcorr.manifests.codec import encode_sample, make_row
+from dcorr.manifests.layout import pair_key as _pair_key, source_row_key
+
 from .filters import FilterConf, ransac, run_filter
-from .labels import label_pair
-from .matchers import MatcherConf, make_matcher
+from .frames import DEFAULT_LONG_SIDE, MAX_PIXELS
+from .labels import EPI_TH, label_pair
+from .matchers import MatcherConf, Runtime, make_matcher
+from .overlap import true_motion
 from .sources import SourceSpec, read_frames
-from .writer import UnitWriter, encode_sample
+from .writer import UnitWriter
 
 
 @dataclass(frozen=True)
 class UnitConf:
     """What a worker needs to process any unit of a build (the build config minus planning)."""
 
-    matcher: MatcherConf
-    filter: FilterConf
-    resize: int | None = None  # long side for matching; None keeps the original size
-    min_motion_px: float = 2.0  # median displacement of inliers below this → 'static'
-    min_matches: int = 30  # fewer kept (inlier) matches → 'too_few_matches' (shot cuts, no overlap)
-    seed: int = 0
-    shard_maxcount: int = 1000
-    shard_maxsize: float = 512e6
+    matcher: MatcherConf = field(default_factory=MatcherConf)
+    filter: FilterConf = field(default_factory=FilterConf)
+    resize: int = field(default=DEFAULT_LONG_SIDE, metadata={"flag": "resize", "min": 0, "help":
+                        "long side for matching (px; 0 = the original size); coordinates stay in original pixels"})
+    min_motion_px: float = field(default=2.0, metadata={"flag": "min-motion", "min": 0.0, "help":
+                                 "median motion (true where GT exists, else of the filter's inliers) below this (px) → static"})
+    min_matches: int = field(default=30, metadata={"flag": "min-matches", "min": 8, "help":
+                             "no GT: fewer filter inliers → too_few_matches (shot cuts, no overlap)"})
+    seed: int = field(default=0, metadata={"flag": "seed", "min": 0, "help": "same seed + same input → byte-identical shards"})
+    shard_maxcount: int = field(default=1000, metadata={"flag": "shard-maxcount", "min": 1, "help": "samples per tar at most"})
+    shard_maxsize: float = field(default=512e6, metadata={"flag": "shard-maxsize", "min": 1e4, "help": "bytes per tar at most"})
+    min_gt_inliers: int = field(default=5, metadata={"flag": "min-gt-inliers", "min": 1, "help":
+                                "GT: fewer GT-true putatives → too_few_matches (the filter never drops a GT pair)"})
+    max_pixels: int = field(default=MAX_PIXELS, metadata={"flag": "max-pixels", "min": 1, "help":
+                            "image headers above this many pixels are refused (decompression-bomb guard)"})
 
 
 @dataclass(frozen=True)
@@ -42,16 +61,20 @@ class Unit:
     domain: str
     pairs: tuple[tuple[int, int], ...]
     fps: float | None = None
+    overlap: tuple[float | None, ...] = ()  # per pair, when pairs were chosen by overlap
 
 
 def pair_seed(seed: int, key: str) -> int:
     return int.from_bytes(hashlib.sha256(f"{seed}:{key}".encode()).digest()[:4], "little")
 
 
-def _base_row(unit: Unit, conf: UnitConf, key: str, i: int | None, j: int | None) -> dict:
-    return {"pair_key": key, "unit": unit.name, "source": unit.source.path, "source_kind": unit.source.kind,
-            "domain": unit.domain, "frame0": i, "frame1": j, "matcher": conf.matcher.name,
-            "filter": conf.filter.name}
+def pair_key(unit: Unit, i: int, j: int) -> str:
+    return _pair_key(unit.source_id, i, j)
+
+
+def base_row(unit: Unit, conf: UnitConf, key: str, i: int | None, j: int | None) -> dict:
+    return make_row(pair_key=key, unit=unit.name, source=unit.source.path, source_kind=unit.source.kind,
+                    domain=unit.domain, frame0=i, frame1=j, matcher=conf.matcher.name, filter=conf.filter.name)
 
 
 def _frame_meta(f) -> dict:
@@ -60,66 +83,186 @@ def _frame_meta(f) -> dict:
             "dist": None if f.dist is None else np.asarray(f.dist).tolist(), "gt_note": f.extra.get("gt_note")}
 
 
-def process_pair(matched, conf: UnitConf, unit: Unit, key: str, f0, f1):
-    """Filter and label one matched pair (corr, score). Returns (row updates, sample or None)."""
-    corr, score = matched
-    n = len(corr)
-    row = {"n_putative": n, "width0": f0.orig_size[0], "height0": f0.orig_size[1],
-           "width1": f1.orig_size[0], "height1": f1.orig_size[1]}
-    seed = pair_seed(conf.seed, key)
-    if n < conf.min_matches:
-        return {**row, "n_kept": 0, "status": "too_few_matches", "error": f"{n} putative matches"}, None
-    res = run_filter(corr, f0.K, f1.K, conf.filter, seed, sizes=(f0.orig_size, f1.orig_size))
+def _gate_estimated(corr, res, conf: UnitConf, f0, f1, seed: int) -> tuple[str | None, str | None, float]:
+    """No GT: the filter's inliers decide. Under --filter none MAGSAC runs just for these checks."""
     if res.error is not None and conf.filter.name != "none":
-        return {**row, "n_kept": 0, "status": "filter_error", "error": res.error}, None
-    # camera-motion and overlap checks need geometric inliers: under --filter none run MAGSAC just for them
+        return "filter_error", res.error, 0.0
     inl = res.kept if conf.filter.name != "none" else ransac.ransac_filter(corr, f0.K, f1.K, FilterConf(), seed).kept
     n_inl = int(inl.sum())
     motion = float(np.median(np.linalg.norm(corr[inl, 2:] - corr[inl, :2], axis=1))) if n_inl else 0.0
-    row.update(n_kept=int(res.kept.sum()), median_motion_px=motion)
-    if conf.filter.name != "none":
-        row["outlier_ratio_est"] = 1.0 - row["n_kept"] / n
     if n_inl < conf.min_matches:
-        return {**row, "status": "too_few_matches", "error": f"{n_inl} geometric inliers"}, None
+        return "too_few_matches", f"{n_inl} geometric inliers", motion
     if motion < conf.min_motion_px:
-        return {**row, "status": "static", "error": f"median inlier motion {motion:.2f}px"}, None
+        return "static", f"median inlier motion {motion:.2f}px", motion
+    return None, None, motion
 
-    arrays = {"corr": corr.astype(np.float32), "kept": res.kept.astype(bool), "score": score.astype(np.float32)}
-    labels, geo = label_pair(corr, f0, f1)
-    if labels is not None:
-        if labels.epi is not None:
-            arrays["gt_err"] = labels.epi.astype(np.float32)
-        if labels.kind == "reprojection":
-            arrays["gt_reproj"] = labels.err.astype(np.float32)
-        elif labels.kind in ("homography", "disparity"):
-            arrays["gt_px"] = labels.err.astype(np.float32)  # transfer / disparity error in pixels
-        lab, inlier, kept = labels.labelled, labels.inlier, res.kept
-        n_lab = int(lab.sum())
-        row.update(n_labelled=n_lab, label_kind=labels.kind)
-        if n_lab:
-            row["outlier_ratio_gt"] = 1.0 - inlier[lab].sum() / n_lab
-            if (kept & lab).any():
-                row["kept_precision_gt"] = float(inlier[kept & lab].mean())
-            if inlier.any():
-                row["kept_recall_gt"] = float(kept[inlier].mean())
-    notes = "; ".join(n for n in (f0.extra.get("gt_note"), f1.extra.get("gt_note")) if n)
-    if notes:
-        row["error"] = f"GT limited: {notes}"
+
+def _gate_gt(corr, labels, conf: UnitConf, f0, f1) -> tuple[str | None, str | None, float]:
+    """GT: the true geometry decides."""
+    true = labels.inlier & labels.labelled
+    n_true = int(true.sum())
+    if n_true < conf.min_gt_inliers:
+        return "too_few_matches", f"{n_true} GT-true putatives (--min-gt-inliers {conf.min_gt_inliers})", 0.0
+    motion = true_motion(corr, true, f0, f1)
+    if motion < conf.min_motion_px:
+        return "static", f"true motion {motion:.2f}px", motion
+    return None, None, motion
+
+
+def _label_arrays(labels) -> dict[str, np.ndarray]:
+    out = {}
+    if labels.epi is not None:
+        out["gt_err"] = labels.epi.astype(np.float32)
+    if labels.kind == "reprojection":
+        out["gt_reproj"] = labels.err.astype(np.float32)
+    elif labels.kind in ("homography", "disparity"):
+        out["gt_px"] = labels.err.astype(np.float32)  # transfer / disparity error in pixels
+    return out
+
+
+def label_stats(labels, kept: np.ndarray) -> dict:
+    lab, inlier = labels.labelled, labels.inlier
+    n_lab = int(lab.sum())
+    row = {"n_labelled": n_lab, "label_kind": labels.kind, "n_gt_inliers": int((inlier & lab).sum())}
+    if n_lab:
+        row["outlier_ratio_gt"] = 1.0 - inlier[lab].sum() / n_lab
+        if (kept & lab).any():
+            row["kept_precision_gt"] = float(inlier[kept & lab].mean())
+        if inlier.any():
+            row["kept_recall_gt"] = float(kept[inlier].mean())
+    if labels.epi is not None:  # the paper's label, for comparison with its outlier levels
+        epi_in = labels.epi < EPI_TH
+        row["outlier_ratio_epi"] = float(1.0 - epi_in.mean())
+        if kept.any():
+            row["kept_precision_epi"] = float(epi_in[kept].mean())
+    return row
+
+
+def _meta(conf: UnitConf, unit: Unit, key: str, f0, f1, res, labels, geo) -> dict:
     norm = ({"kind": "intrinsics"} if f0.K is not None and f1.K is not None else
             {"kind": "image_size", "rule": "(x - (w-1)/2) / max(w, h)"})
-    meta = {"key": key, "source": unit.source.path, "source_kind": unit.source.kind, "domain": unit.domain,
+    return {"key": key, "source": unit.source.path, "source_kind": unit.source.kind, "domain": unit.domain,
             "frames": [_frame_meta(f0), _frame_meta(f1)], "matcher": asdict(conf.matcher),
             "filter": asdict(conf.filter), "filter_model": None if res.model is None else res.model.tolist(),
             "filter_model_kind": res.model_kind, "resize_long_side": conf.resize, "normalisation": norm,
             "gt": {**geo, "label_kind": labels.kind if labels else None}, "seed": conf.seed}
+
+
+def process_pair(matched, conf: UnitConf, unit: Unit, key: str, f0, f1):
+    """Filter, label and gate one matched pair (corr, score). Returns (row updates, sample or None)."""
+    corr, score = matched
+    n = len(corr)
+    row = {"n_putative": n, "width0": f0.orig_size[0], "height0": f0.orig_size[1],
+           "width1": f1.orig_size[0], "height1": f1.orig_size[1]}
+    labels, geo = label_pair(corr, f0, f1) if n else (None, {})
+    row["gate"] = "gt" if labels is not None else "estimated"
+    if labels is None and n < conf.min_matches:
+        return {**row, "n_kept": 0, "status": "too_few_matches", "error": f"{n} putative matches"}, None
+    seed = pair_seed(conf.seed, key)
+    res = run_filter(corr, f0.K, f1.K, conf.filter, seed, sizes=(f0.orig_size, f1.orig_size))
+    if labels is None:
+        status, why, motion = _gate_estimated(corr, res, conf, f0, f1, seed)
+    else:
+        status, why, motion = _gate_gt(corr, labels, conf, f0, f1)
+        row.update(label_stats(labels, res.kept))
+    row.update(n_kept=int(res.kept.sum()), median_motion_px=motion)
+    if conf.filter.name != "none" and res.error is None:
+        row["outlier_ratio_est"] = 1.0 - row["n_kept"] / n
+    if status is not None:
+        return {**row, "status": status, "error": why}, None
+    arrays = {"corr": corr.astype(np.float32), "kept": res.kept.astype(bool), "score": score.astype(np.float32)}
+    if labels is not None:
+        arrays.update(_label_arrays(labels))
+    notes = [n_ for n_ in (f0.extra.get("gt_note"), f1.extra.get("gt_note")) if n_]
+    error = [f"GT limited: {'; '.join(notes)}"] if notes else []
+    if res.error is not None and conf.filter.name != "none":
+        error.append(f"filter: {res.error}")  # a GT pair whose filter failed: kept, with the reason
+    if error:
+        row["error"] = "; ".join(error)
+    meta = _meta(conf, unit, key, f0, f1, res, labels, geo)
     return {**row, "status": "ok"}, encode_sample(key, arrays, meta)
 
 
-def pair_key(unit: Unit, i: int, j: int) -> str:
-    return f"{unit.source_id}-{i:06d}-{j:06d}"
+class _UnitRun:
+    """The streaming state of one unit: frame cache, pending pairs, rows."""
+
+    def __init__(self, unit: Unit, conf: UnitConf, out_dir: str, progress, runtime: Runtime):
+        self.unit, self.conf, self.progress = unit, conf, progress
+        self.writer = UnitWriter(Path(out_dir), unit.name, conf.shard_maxcount, conf.shard_maxsize)
+        self.matcher = make_matcher(conf.matcher, runtime)
+        self.rows: list[dict] = []
+        self.pairs = sorted(unit.pairs, key=lambda p: (p[1], p[0]))
+        self.overlap = dict(zip(unit.pairs, unit.overlap))
+        self.last_use: dict[int, int] = {}
+        self.by_second: dict[int, list[int]] = {}
+        for i, j in self.pairs:
+            self.last_use[i] = max(self.last_use.get(i, -1), j)
+            self.last_use[j] = max(self.last_use.get(j, -1), j)
+            self.by_second.setdefault(j, []).append(i)
+        self.cache: dict[int, object] = {}  # frame index → (Frame, features) or error string
+        # Pairs wait in `pending` until a batch is full, so a batched matcher (learned ones on CUDA) sees
+        # several pairs per forward; each entry holds its frames, so evicting them from the cache is safe.
+        on_cuda = getattr(getattr(self.matcher, "device", None), "type", "cpu") == "cuda"
+        self.batch = max(1, runtime.batch) if on_cuda and hasattr(self.matcher, "match_batch") else 1
+        self.pending: list[tuple] = []
+
+    def add_frame(self, idx: int, frame) -> None:
+        try:
+            self.cache[idx] = frame if isinstance(frame, str) else (frame, self.matcher.features(frame))
+        except Exception as e:  # noqa: BLE001 - a feature failure is this frame's problem only
+            self.cache[idx] = f"feature error: {type(e).__name__}: {e}"
+        for i in self.by_second.get(idx, []):
+            self._queue(i, idx)
+        for f in [f for f in self.cache if self.last_use.get(f, -1) <= idx]:
+            del self.cache[f]
+
+    def _queue(self, i: int, j: int) -> None:
+        key = pair_key(self.unit, i, j)
+        row = base_row(self.unit, self.conf, key, i, j)
+        if self.overlap.get((i, j)) is not None:
+            row["overlap"] = float(self.overlap[(i, j)])
+        a, b = self.cache.get(i, "frame missing"), self.cache[j]
+        if isinstance(a, str) or isinstance(b, str):
+            row.update(status="decode_error", error=a if isinstance(a, str) else b)
+            self.pending.append((key, row, None, None))
+        else:
+            row.update(t0=a[0].timestamp, t1=b[0].timestamp)
+            self.pending.append((key, row, a, b))
+        if len(self.pending) >= self.batch:
+            self.flush()
+
+    def _batched(self) -> dict[int, object]:
+        ready = [(k, p) for k, p in enumerate(self.pending) if p[2] is not None]
+        if len(ready) < 2:
+            return {}
+        try:
+            res = self.matcher.match_batch([(p[2][1], p[3][1]) for _, p in ready])
+            return {k: m for (k, _), m in zip(ready, res)}
+        except Exception as e:  # noqa: BLE001 - fall back to one pair at a time, which records its own error
+            print(f"batched matching failed ({type(e).__name__}: {e}); matching pairs one by one")
+            return {}
+
+    def flush(self) -> None:
+        matched = self._batched()
+        for k, (key, row, a, b) in enumerate(self.pending):
+            if a is not None:
+                (f0, x0), (f1, x1) = a, b
+                try:
+                    m = matched[k] if k in matched else self.matcher.match(x0, x1)
+                    upd, sample = process_pair(m, self.conf, self.unit, key, f0, f1)
+                except Exception as e:  # noqa: BLE001 - record, keep going
+                    upd, sample = {"status": "error", "error": f"{type(e).__name__}: {e}"}, None
+                    traceback.print_exc()
+                row.update(upd)
+                if sample is not None:
+                    row["shard"] = self.writer.write(sample)
+            self.rows.append(row)
+            if self.progress is not None:
+                self.progress(1)
+        self.pending.clear()
 
 
-def run_unit(unit: Unit, conf: UnitConf, out_dir: str, progress=None) -> dict:
+def run_unit(unit: Unit, conf: UnitConf, out_dir: str, progress=None, runtime: Runtime = Runtime()) -> dict:
     """Process and commit one unit. Returns counts by status. Never raises for bad input.
 
     progress: optional callable, called with 1 after each pair (a queue's put, a bar's advance).
@@ -127,82 +270,22 @@ def run_unit(unit: Unit, conf: UnitConf, out_dir: str, progress=None) -> dict:
     import cv2
 
     cv2.setNumThreads(1)  # one process per core: no oversubscription
-    writer = UnitWriter(Path(out_dir), unit.name, conf.shard_maxcount, conf.shard_maxsize)
-    rows: list[dict] = []
-    matcher = make_matcher(conf.matcher)
-    pairs = sorted(unit.pairs, key=lambda p: (p[1], p[0]))
-    needed = sorted({f for p in pairs for f in p})
-    last_use = {}
-    for i, j in pairs:
-        last_use[i] = max(last_use.get(i, -1), j)
-        last_use[j] = max(last_use.get(j, -1), j)
-    by_second: dict[int, list[int]] = {}
-    for i, j in pairs:
-        by_second.setdefault(j, []).append(i)
-    cache: dict[int, tuple] = {}  # frame index → (Frame, features) or error string
-    # Pairs wait in `pending` until a batch is full, so a batched matcher (learned ones on CUDA) sees
-    # several pairs per forward; each entry holds its frames, so evicting them from the cache is safe.
-    on_cuda = getattr(getattr(matcher, "device", None), "type", "cpu") == "cuda"
-    batch = max(1, conf.matcher.batch) if on_cuda and hasattr(matcher, "match_batch") else 1
-    pending: list[tuple] = []
-
-    def flush():
-        ready = [(k, p) for k, p in enumerate(pending) if p[2] is not None]
-        matched: dict[int, object] = {}
-        try:
-            if len(ready) > 1:
-                res = matcher.match_batch([(p[2][1], p[3][1]) for _, p in ready])
-                matched = {k: m for (k, _), m in zip(ready, res)}
-        except Exception as e:  # noqa: BLE001 - fall back to one pair at a time, which records its own error
-            print(f"batched matching failed ({type(e).__name__}: {e}); matching pairs one by one")
-        for k, (key, row, a, b) in enumerate(pending):
-            if a is not None:
-                (f0, x0), (f1, x1) = a, b
-                try:
-                    m = matched[k] if k in matched else matcher.match(x0, x1)
-                    upd, sample = process_pair(m, conf, unit, key, f0, f1)
-                except Exception as e:  # noqa: BLE001 - record, keep going
-                    upd, sample = {"status": "error", "error": f"{type(e).__name__}: {e}"}, None
-                    traceback.print_exc()
-                row.update(upd)
-                if sample is not None:
-                    row["shard"] = writer.write(sample)
-            rows.append(row)
-            if progress is not None:
-                progress(1)
-        pending.clear()
-
-    for idx, frame in read_frames(unit.source, needed, conf.resize, conf.seed):
-        try:
-            cache[idx] = frame if isinstance(frame, str) else (frame, matcher.features(frame))
-        except Exception as e:  # noqa: BLE001 - a feature failure is this frame's problem only
-            cache[idx] = f"feature error: {type(e).__name__}: {e}"
-        for i in by_second.get(idx, []):
-            key = pair_key(unit, i, idx)
-            row = _base_row(unit, conf, key, i, idx)
-            a, b = cache.get(i, "frame missing"), cache[idx]
-            if isinstance(a, str) or isinstance(b, str):
-                row.update(status="decode_error", error=a if isinstance(a, str) else b)
-                pending.append((key, row, None, None))
-            else:
-                row.update(t0=a[0].timestamp, t1=b[0].timestamp)
-                pending.append((key, row, a, b))
-            if len(pending) >= batch:
-                flush()
-        for f in [f for f in cache if last_use.get(f, -1) <= idx]:
-            del cache[f]
-    flush()
-    writer.commit(rows)
+    run = _UnitRun(unit, conf, out_dir, progress, runtime)
+    needed = sorted({f for p in run.pairs for f in p})
+    for idx, frame in read_frames(unit.source, needed, conf.resize or None, conf.seed, conf.max_pixels):
+        run.add_frame(idx, frame)
+    run.flush()
+    run.writer.commit(run.rows)
     counts: dict[str, int] = {}
-    for r in rows:
+    for r in run.rows:
         counts[r["status"]] = counts.get(r["status"], 0) + 1
     return counts
 
 
 def record_source_failure(out_dir: str, unit: Unit, conf: UnitConf, status: str, error: str) -> dict:
-    """A source that cannot be planned (unreadable, no media, one frame) gets one manifest row."""
+    """A source that cannot be planned (unreadable, no media, one frame, invalid) gets one manifest row."""
     writer = UnitWriter(Path(out_dir), unit.name, conf.shard_maxcount, conf.shard_maxsize)
-    row = _base_row(unit, conf, f"{unit.source_id}-source", None, None)
+    row = base_row(unit, conf, source_row_key(unit.source_id), None, None)
     row.update(status=status, error=error)
     writer.commit([row])
     return {status: 1}

@@ -1,21 +1,13 @@
-"""The manifest contract: one Parquet row per *attempted* pair (ok or skipped), one file per work unit.
-
-A sample (one per ok pair, in the unit's shard) holds:
-  corr.npy   float32 (N, 4)  x1, y1, x2, y2 in original-image pixels, all putative matches
-  kept.npy   bool    (N,)    the filter's decision
-  score.npy  float32 (N,)    matcher confidence, higher = better
-  gt_err.npy float32 (N,)    symmetric epipolar distance on normalised coords (when pose known)
-  gt_reproj.npy float32 (N,) reprojection error in px, NaN unlabelled, inf occluded (when depth known)
-  gt_px.npy     float32 (N,) homography transfer / disparity error in px (homography / disparity GT)
-  meta.json  sizes, K1/K2, source, frames, timestamps, matcher/filter conf, resize, GT pose, normalisation
-"""
+"""The manifest schema: one Parquet row per *attempted* pair (ok or skipped), one file per work unit
+(or per compacted group of units). The sample contract is in `codec.py`, the folder layout in
+`layout.py`. Schema and dcorr versions are written into each file's key-value metadata."""
 from __future__ import annotations
 
 from importlib import metadata
 
 import pyarrow as pa
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: gate, overlap, n_gt_inliers, outlier_ratio_epi, kept_precision_epi
 
 MANIFEST_SCHEMA = pa.schema([
     ("pair_key", pa.string()),
@@ -33,7 +25,7 @@ MANIFEST_SCHEMA = pa.schema([
     ("n_putative", pa.int32()),
     ("n_kept", pa.int32()),
     ("outlier_ratio_est", pa.float32()),  # 1 − n_kept / n_putative under a geometric filter; null under none
-    ("outlier_ratio_gt", pa.float32()),  # over labelled matches; null without GT
+    ("outlier_ratio_gt", pa.float32()),  # over labelled matches, primary label; null without GT
     ("n_labelled", pa.int32()),
     ("label_kind", pa.string()),
     ("kept_precision_gt", pa.float32()),
@@ -43,20 +35,19 @@ MANIFEST_SCHEMA = pa.schema([
     ("height0", pa.int32()),
     ("width1", pa.int32()),
     ("height1", pa.int32()),
-    ("status", pa.string()),  # ok | static | too_few_matches | decode_error | filter_error | no_media | ...
-    ("error", pa.string()),
+    ("status", pa.string()),  # ok | static | too_few_matches | decode_error | filter_error | no_media | error …
+    ("error", pa.string()),  # a sentence: why skipped, or notes on an ok pair ("GT limited: …", "filter: …")
+    ("gate", pa.string()),  # which checks decided ok / skip: gt (true geometry) | estimated (the filter's)
+    ("overlap", pa.float32()),  # pair-selection score: depth-consistent reprojection share, or COLMAP covisibility
+    ("n_gt_inliers", pa.int32()),  # putatives that are true under the primary label
+    ("outlier_ratio_epi", pa.float32()),  # the paper's label: symmetric epipolar distance ≥ 1e-4 (pose known)
+    ("kept_precision_epi", pa.float32()),  # the kept set's precision under that label
 ])
 
 
 def dcorr_version() -> str:
+    """The installed dcorr version (recorded in manifests, dataset.json and checkpoints)."""
     try:
         return metadata.version("dcorr")
     except metadata.PackageNotFoundError:  # running from a source tree
         return "0+unknown"
-
-
-def table(rows: list[dict]) -> pa.Table:
-    cols = {f.name: [r.get(f.name) for r in rows] for f in MANIFEST_SCHEMA}
-    t = pa.table(cols, schema=MANIFEST_SCHEMA)
-    return t.replace_schema_metadata({b"dcorr_schema_version": str(SCHEMA_VERSION).encode(),
-                                      b"dcorr_version": dcorr_version().encode()})

@@ -12,14 +12,15 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
-import pyarrow.dataset as ds
+
+from .layout import DatasetError, Layout, write_json
+from .reader import Dataset, local_path
 
 SET_FIELDS = ("domain", "matcher", "source", "source_kind", "label_kind", "filter")
 RANGE_FIELDS = {"outlier_gt": "outlier_ratio_gt", "outlier_est": "outlier_ratio_est", "n_kept": "n_kept",
@@ -44,17 +45,32 @@ def parse(expr: str) -> Selection:
         if key in SET_FIELDS:
             sets.append((key, tuple(v.strip() for v in val.split(","))))
         elif key in RANGE_FIELDS:
-            lo, colon, hi = val.partition(":")
-            if not colon:
-                raise ValueError(f"--select: {key} takes a range LO:HI, got {val!r}")
-            ranges.append((key, float(lo) if lo else None, float(hi) if hi else None))
-        elif key == "count":
-            count = int(val)
-        elif key == "seed":
-            seed = int(val)
+            ranges.append((key, *_range(key, val)))
+        elif key in ("count", "seed"):
+            n = _int(key, val)
+            if key == "count" and n < 1:
+                raise ValueError(f"--select: count must be ≥ 1, got {n}")
+            count, seed = (n, seed) if key == "count" else (count, n)
         else:
             raise ValueError(f"--select: unknown key {key!r}; known: {', '.join([*SET_FIELDS, *RANGE_FIELDS, 'count', 'seed'])}")
     return Selection(tuple(sets), tuple(ranges), count, seed)
+
+
+def _int(key: str, val: str) -> int:
+    try:
+        return int(val)
+    except ValueError:
+        raise ValueError(f"--select: {key} takes an integer, got {val!r}") from None
+
+
+def _range(key: str, val: str) -> tuple[float | None, float | None]:
+    lo, colon, hi = val.partition(":")
+    if not colon:
+        raise ValueError(f"--select: {key} takes a range LO:HI, got {val!r}")
+    try:
+        return (float(lo) if lo else None, float(hi) if hi else None)
+    except ValueError:
+        raise ValueError(f"--select: {key} range {val!r} is not LO:HI numbers") from None
 
 
 def _rank(keys: list[str], seed: int) -> np.ndarray:
@@ -68,8 +84,10 @@ def select(roots: list[str | Path], sel: Selection) -> pa.Table:
     tables = []
     for root in roots:
         root = Path(root)
-        if not (root / "manifests").is_dir():
-            raise FileNotFoundError(f"{root}: no manifests/ (--select needs dataset folders)")
+        try:
+            dset = Dataset(root)
+        except DatasetError as e:
+            raise FileNotFoundError(f"{e} (--select needs dataset folders)") from None
         expr = pc.field("status") == "ok"
         for key, vals in sel.sets:
             expr &= pc.field(key).isin(list(vals))
@@ -80,7 +98,7 @@ def select(roots: list[str | Path], sel: Selection) -> pa.Table:
             if hi is not None:
                 expr &= col <= hi
         cols = ["pair_key", "shard", "domain", "matcher", "source", "outlier_ratio_gt", "outlier_ratio_est"]
-        t = ds.dataset(str(root / "manifests"), format="parquet").to_table(columns=cols, filter=expr)
+        t = dset.manifests(cols, filter=expr)
         tables.append(t.append_column("root", pa.array([str(root.resolve())] * len(t), pa.string())))
     t = pa.concat_tables(tables) if tables else pa.table({})
     if sel.count is not None and len(t) > sel.count:
@@ -95,19 +113,28 @@ def write_subset(roots, sel: Selection, out: Path, expr: str = "") -> dict:
     t = select(roots, sel)
     by_shard: dict[str, list[str]] = {}
     for root, shard, key in zip(t["root"].to_pylist(), t["shard"].to_pylist(), t["pair_key"].to_pylist()):
-        by_shard.setdefault(os.path.join(root, "shards", shard), []).append(key)
+        by_shard.setdefault(str(Layout(Path(root)).shard(shard)), []).append(key)
     doc = {"format": "dcorr-subset/1", "expr": expr, "selection": asdict(sel), "datasets": [str(r) for r in roots],
            "pairs": len(t), "shards": {k: sorted(v) for k, v in sorted(by_shard.items())}}
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_suffix(out.suffix + ".tmp")
-    tmp.write_text(json.dumps(doc, indent=1))
-    os.replace(tmp, out)
+    write_json(out, doc)
     return doc
 
 
 def read_subset(path: str | Path) -> dict[str, frozenset[str]]:
-    doc = json.loads(Path(path).read_text())
-    if doc.get("format") != "dcorr-subset/1":
+    """Shard path → keys. Every shard path must be a local .tar (a subset file never gets to run
+    `pipe:` commands or reach URLs): anything else is refused naming the file and the entry."""
+    try:
+        doc = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{path}: not a readable subset file ({e})") from None
+    if not isinstance(doc, dict) or doc.get("format") != "dcorr-subset/1" or not isinstance(doc.get("shards"), dict):
         raise ValueError(f"{path}: not a dcorr subset file")
-    return {url: frozenset(keys) for url, keys in doc["shards"].items()}
+    out = {}
+    for url, keys in doc["shards"].items():
+        local_path(url, str(path), "shard")
+        if not url.endswith(".tar") or not isinstance(keys, list) or not all(isinstance(k, str) for k in keys):
+            raise ValueError(f"{path}: shard entry {url!r} is not a .tar path with a list of keys")
+        out[url] = frozenset(keys)
+    return out

@@ -1,28 +1,34 @@
 """`dcorr stats`: what datasets hold, from their Parquet manifests only (never the shards).
 
-Everything is computed with pyarrow.compute group-bys over a pyarrow.dataset scan: no Python loop
-over rows, so a million-row manifest takes seconds. JSON keys are stable (STATS_KEYS documents them).
+Everything is computed with pyarrow.compute group-bys over a projected scan (only the columns
+below): no Python loop over rows, so a million-row manifest takes seconds. JSON keys are stable
+(STATS_KEYS documents them); JSON output rounds floats to 4 decimals (`rounded`).
 """
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
-import pyarrow.dataset as ds
+
+from .reader import Dataset
 
 COLUMNS = ["pair_key", "source", "source_kind", "domain", "matcher", "filter", "status", "n_putative", "n_kept",
-           "outlier_ratio_est", "outlier_ratio_gt", "kept_precision_gt", "kept_recall_gt", "label_kind"]
+           "outlier_ratio_est", "outlier_ratio_gt", "kept_precision_gt", "kept_recall_gt", "label_kind", "gate",
+           "overlap"]
 QUANTILES = (0.1, 0.25, 0.5, 0.75, 0.9)
 HIST_BINS = 10  # outlier-ratio histogram over [0, 1]
+OVERLAP_BIN = 0.1  # --by overlap groups pairs in bins of this width
 
-# JSON layout: {"datasets": [...], "by": [...], "overall": GROUP, "groups": [GROUP, ...]} with GROUP =
+# JSON layout: {"datasets": [...], "by": [...], "source_prefix": str, "overall": GROUP, "groups": [GROUP, ...]}
 STATS_KEYS = {
     "key": "dict of the --by columns → value (empty for overall)",
     "pairs_attempted": "rows in the manifests",
     "pairs_ok": "rows with status ok (samples in shards)",
     "skipped": "status → count, for every status other than ok",
+    "gate": "gt | estimated → attempted pairs whose keep/skip checks used true geometry / the filter's estimate",
     "correspondences": "sum of n_putative over ok pairs",
     "n_putative": "DIST over ok pairs", "n_kept": "DIST over ok pairs",
     "outlier_ratio_est": "DIST + hist over ok pairs with an estimate",
@@ -33,23 +39,44 @@ STATS_KEYS = {
 }
 
 
+def _relative_sources(t: pa.Table) -> tuple[pa.Table, str]:
+    vals = t["source"].to_pylist()
+    absolute = sorted({v for v in vals if v and os.path.isabs(v)})
+    if not absolute:
+        return t, ""
+    prefix = os.path.commonpath(absolute) if len(absolute) > 1 else os.path.dirname(absolute[0])
+    rel = [os.path.relpath(v, prefix) if v and os.path.isabs(v) else v for v in vals]
+    return t.set_column(t.schema.get_field_index("source"), "source", pa.array(rel, pa.string())), prefix
+
+
 def load(roots: list[Path]) -> pa.Table:
-    """All manifests of the given dataset folders, with a `dataset` column."""
+    """All manifests of the given dataset folders (projected), with a `dataset` column; sources
+    relative to their common folder (kept in the table's metadata)."""
     tabs = []
     for r in roots:
-        mdir = Path(r) / "manifests"
-        if not mdir.is_dir():
-            raise FileNotFoundError(f"{r}: no manifests/ folder (not a dcorr dataset)")
-        d = ds.dataset(str(mdir), format="parquet")
-        t = d.to_table(columns=[c for c in COLUMNS if c in d.schema.names])
+        t = Dataset(r).manifests(COLUMNS)
         tabs.append(t.append_column("dataset", pa.array([str(r)] * len(t), pa.string())))
-    return pa.concat_tables(tabs, promote_options="default")
+    t, prefix = _relative_sources(pa.concat_tables(tabs, promote_options="default"))
+    domain = pc.if_else(pc.equal(pc.fill_null(t["domain"], ""), ""), "-", t["domain"])
+    t = t.set_column(t.schema.get_field_index("domain"), "domain", domain)
+    return t.replace_schema_metadata({b"source_prefix": prefix.encode()})
+
+
+def _binned(t: pa.Table, by: list[str]) -> pa.Table:
+    if "overlap" not in by:
+        return t
+    v = t["overlap"].to_numpy(zero_copy_only=False).astype(float)
+    lo = np.floor(np.nan_to_num(v, nan=-1) / OVERLAP_BIN) * OVERLAP_BIN
+    labels = [f"{a:.1f}-{a + OVERLAP_BIN:.1f}" if np.isfinite(x) else "-" for a, x in zip(lo, v)]
+    return t.set_column(t.schema.get_field_index("overlap"), "overlap", pa.array(labels, pa.string()))
 
 
 def _dist(t: pa.Table, col: str, keys: list[str], hist: bool) -> dict[tuple, dict]:
     valid = t.filter(pc.is_valid(t[col]))
     if len(valid) == 0:
         return {}
+    valid = valid.set_column(valid.schema.get_field_index(col), col, pc.cast(valid[col], pa.float64())) \
+        if pa.types.is_floating(valid.schema.field(col).type) else valid
     aggs = [(col, "count"), (col, "mean"), (col, "min"), (col, "max"),
             (col, "tdigest", pc.TDigestOptions(q=list(QUANTILES)))]
     g = valid.group_by(keys, use_threads=True).aggregate(aggs) if keys else None
@@ -80,39 +107,62 @@ def _means(t: pa.Table, cols: list[str], keys: list[str]) -> dict[tuple, dict]:
     return {tuple(r[k] for k in keys): {c: r[f"{c}_mean"] for c in cols} for r in rows}
 
 
+def _round(x):
+    if isinstance(x, float):
+        return round(x, 4)
+    if isinstance(x, dict):
+        return {k: _round(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_round(v) for v in x]
+    return x
+
+
 def compute(tab: pa.Table, by: list[str]) -> dict:
     for k in by:
         if k not in tab.schema.names:
             raise ValueError(f"--by {k!r}: not a manifest column ({', '.join(tab.schema.names)})")
-    groups = [by] if by else []
-    report = {"datasets": sorted(set(tab["dataset"].to_pylist())), "by": by}
-    for name, keys in [("overall", [])] + [("groups", g) for g in groups]:
-        res = _group_stats(tab, keys)
-        report[name] = res[()] if name == "overall" else [res[k] for k in sorted(res, key=lambda k: [str(x) for x in k])]
-    if not by:
-        report["groups"] = []
+    tab = _binned(tab, by)
+    report = {"datasets": sorted(set(tab["dataset"].to_pylist())), "by": by,
+              "source_prefix": (tab.schema.metadata or {}).get(b"source_prefix", b"").decode()}
+    report["overall"] = _group_stats(tab, [])[()]
+    res = _group_stats(tab, by) if by else {}
+    report["groups"] = [res[k] for k in sorted(res, key=lambda k: [str(x) for x in k])]
     return report
+
+
+def rounded(report: dict) -> dict:
+    """The report for JSON output: floats to 4 decimals (float32 columns carry noise beyond that)."""
+    return _round(report)
+
+
+def _counts(tab: pa.Table, keys: list[str], col: str) -> list[dict]:
+    return tab.group_by(keys + [col]).aggregate([("pair_key", "count")]).to_pylist()
 
 
 def _group_stats(tab: pa.Table, keys: list[str]) -> dict[tuple, dict]:
     ok = tab.filter(pc.equal(tab["status"], "ok"))
     att = (tab.group_by(keys).aggregate([("status", "count")]).to_pylist() if keys
            else [{"status_count": len(tab)}])
-    status = tab.group_by(keys + ["status"]).aggregate([("pair_key", "count")]).to_pylist()
     out: dict[tuple, dict] = {}
     for r in att:
         k = tuple(r[c] for c in keys)
         out[k] = {"key": dict(zip(keys, k)), "pairs_attempted": r["status_count"], "pairs_ok": 0, "skipped": {},
-                  "correspondences": 0, "n_putative": None, "n_kept": None, "outlier_ratio_est": None,
+                  "gate": {}, "correspondences": 0, "n_putative": None, "n_kept": None, "outlier_ratio_est": None,
                   "outlier_ratio_gt": None, "kept_precision_gt": None, "kept_recall_gt": None, "share_over_90": None}
-    for r in status:
-        k = tuple(r[c] for c in keys)
+    for r in _counts(tab, keys, "status"):
+        g = out[tuple(r[c] for c in keys)]
         if r["status"] == "ok":
-            out[k]["pairs_ok"] = r["pair_key_count"]
+            g["pairs_ok"] = r["pair_key_count"]
         else:
-            out[k]["skipped"][r["status"]] = r["pair_key_count"]
-    if len(ok) == 0:
-        return out
+            g["skipped"][r["status"]] = r["pair_key_count"]
+    for r in _counts(tab.filter(pc.is_valid(tab["gate"])), keys, "gate"):
+        out[tuple(r[c] for c in keys)]["gate"][r["gate"]] = r["pair_key_count"]
+    if len(ok):
+        _ok_stats(ok, keys, out)
+    return out
+
+
+def _ok_stats(ok: pa.Table, keys: list[str], out: dict) -> None:
     sums = (ok.group_by(keys).aggregate([("n_putative", "sum")]).to_pylist() if keys
             else [{"n_putative_sum": pc.sum(ok["n_putative"]).as_py()}])
     for r in sums:
@@ -127,39 +177,80 @@ def _group_stats(tab: pa.Table, keys: list[str]) -> dict[tuple, dict]:
     hard = hard.filter(pc.is_valid(hard["_hard"]))
     for k, d in _means(hard, ["_hard"], keys).items():
         out[k]["share_over_90"] = d["_hard"]
-    return out
+
+
+HEADERS = ["group", "attempted", "ok", "skipped", "gate GT/est.", "corr.", "putative μ", "kept μ", "outl. est μ/med",
+           "outl. GT μ/med", "kept P/R (GT)", "pairs >90 % outl."]
+
+
+def _fmt(d, k="mean", fmt="{:.3f}") -> str:
+    return "-" if not d or d.get(k) is None else fmt.format(d[k])
+
+
+def _row(g: dict) -> list[str]:
+    key = ", ".join(str(v) for v in g["key"].values()) or "overall"
+    sk = ", ".join(f"{k} {v}" for k, v in sorted(g["skipped"].items())) or "-"
+    pr = ("-" if g["kept_precision_gt"] is None else
+          f"{g['kept_precision_gt']:.3f}/" + ("-" if g["kept_recall_gt"] is None else f"{g['kept_recall_gt']:.3f}"))
+    gate = f"{g['gate'].get('gt', 0)}/{g['gate'].get('estimated', 0)}"
+    return [key, str(g["pairs_attempted"]), str(g["pairs_ok"]), sk, gate, str(g["correspondences"]),
+            _fmt(g["n_putative"], fmt="{:.0f}"), _fmt(g["n_kept"], fmt="{:.0f}"),
+            f"{_fmt(g['outlier_ratio_est'])}/{_fmt(g['outlier_ratio_est'], 'median')}",
+            f"{_fmt(g['outlier_ratio_gt'])}/{_fmt(g['outlier_ratio_gt'], 'median')}", pr,
+            "-" if g["share_over_90"] is None else f"{g['share_over_90']:.1%}"]
+
+
+def render(rep: dict, roots) -> None:
+    """The stats table on the terminal (rich)."""
+    from rich.console import Console
+    from rich.table import Table
+
+    title = f"dcorr stats — {', '.join(map(str, roots))}"
+    if rep.get("source_prefix"):
+        title += f" (sources relative to {rep['source_prefix']})"
+    t = Table(title=title, caption="pairs >90 % outl.: share of ok pairs whose outlier ratio (GT where known, "
+                                   "else estimated) exceeds 0.9; gate: pairs decided by true geometry / by the filter")
+    for c in HEADERS:
+        t.add_column(c, justify="left" if c in ("group", "skipped") else "right")
+    for g in [*rep["groups"], {**rep["overall"], "key": {"": "overall"}}]:
+        t.add_row(*_row(g))
+    Console(width=220).print(t)
 
 
 def plot(tab: pa.Table, path: Path) -> None:
-    """Outlier-ratio histograms per matcher (GT where known, else estimated) + pair counts per source."""
+    """Outlier-ratio histograms per dataset × matcher (GT where known, else estimated) + pair counts
+    by status per dataset × matcher."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     ok = tab.filter(pc.equal(tab["status"], "ok"))
-    fig, (a1, a2) = plt.subplots(1, 2, figsize=(12, 4.5))
-    ratio = pc.coalesce(ok["outlier_ratio_gt"], ok["outlier_ratio_est"]).to_numpy(zero_copy_only=False)
-    matchers = ok["matcher"].to_numpy(zero_copy_only=False)
-    for m in sorted(set(matchers)):
-        v = ratio[(matchers == m) & np.isfinite(ratio.astype(float))].astype(float)
-        if len(v):
-            a1.hist(v, bins=np.linspace(0, 1, 21), alpha=0.55, label=f"{m} (n={len(v)}, mean {v.mean():.2f})")
+    multi = len(set(tab["dataset"].to_pylist())) > 1
+    label = lambda d, m: f"{Path(d).name}: {m}" if multi else m  # noqa: E731
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(13, 4.8))
+    ratio = pc.coalesce(ok["outlier_ratio_gt"], ok["outlier_ratio_est"]).to_numpy(zero_copy_only=False).astype(float)
+    groups = [label(d, m) for d, m in zip(ok["dataset"].to_pylist(), ok["matcher"].to_pylist())]
+    for g in sorted(set(groups)):
+        sel = np.array([x == g for x in groups]) & np.isfinite(ratio)
+        if sel.any():
+            a1.hist(ratio[sel], bins=np.linspace(0, 1, 21), alpha=0.55, label=f"{g} (n={sel.sum()}, mean {ratio[sel].mean():.2f})")
     a1.set_xlabel("outlier ratio (GT where known, else RANSAC estimate)")
     a1.set_ylabel("pairs")
     a1.legend(fontsize=8)
     a1.set_title("outlier ratio per matcher")
-    counts = tab.group_by(["source", "status"]).aggregate([("pair_key", "count")]).to_pylist()
-    sources = sorted({r["source"] for r in counts})
-    statuses = sorted({r["status"] for r in counts})
-    bottom = np.zeros(len(sources))
+    rows = tab.group_by(["dataset", "matcher", "status"]).aggregate([("pair_key", "count")]).to_pylist()
+    names = sorted({label(r["dataset"], r["matcher"]) for r in rows})
+    statuses = sorted({r["status"] for r in rows})
+    bottom = np.zeros(len(names))
     for s in statuses:
-        v = np.array([sum(r["pair_key_count"] for r in counts if r["source"] == src and r["status"] == s) for src in sources])
-        a2.barh([Path(x).name for x in sources], v, left=bottom, label=s)
+        v = np.array([sum(r["pair_key_count"] for r in rows if label(r["dataset"], r["matcher"]) == n and r["status"] == s)
+                      for n in names])
+        a2.barh(names, v, left=bottom, label=s)
         bottom += v
-    a2.set_xlabel("pairs")
+    a2.set_xlabel("pairs attempted")
     a2.legend(fontsize=8)
-    a2.set_title("pairs per source by status")
+    a2.set_title("pairs by status, per dataset × matcher")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

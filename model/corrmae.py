@@ -23,6 +23,7 @@ from .losses import corrmae_loss
 class CorrMAEConf:
     encoder: str = "corrformer-small"
     channels: int = 128
+    interaction: str = "shared"  # CorrFormer: shared (Eq. 9) | cross (Table "encoder" row (d))
     knn: int = 9
     mask_ratio: float = 0.6  # paper: 0.6 (0.4 and 0.8 worse)
     block_mask: bool = False  # mask the nearest neighbours (in image A) of a random centre
@@ -42,7 +43,7 @@ class CorrMAE(nn.Module):
         self.conf = conf
         c = conf.channels
         self.proj = nn.Sequential(nn.Conv2d(4, c, 1), nn.BatchNorm2d(c), nn.ReLU())
-        self.encoder = encoder_spec(conf.encoder).make(c, conf.knn)
+        self.encoder = encoder_spec(conf.encoder).make(c, conf.knn, conf.interaction)
         self.prompt = nn.Sequential(nn.Linear(4, c), nn.GELU(), nn.Linear(c, c))
         self.decoder = nn.ModuleList(FlowBlock(c) for _ in range(conf.decoder_depth))
         self.head = nn.Sequential(nn.LayerNorm(c), nn.Linear(c, c), nn.GELU(), nn.Linear(c, 4))

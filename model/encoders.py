@@ -2,19 +2,23 @@
 same shape plus a (possibly empty) list of auxiliary logit sets (B, N) that the pruner supervises
 and feeds to the next stage.
 
-Parameter budget of the full π = 2 pruner (C = 128; stage 1 k = 9, 4 input channels; stage 2 k = 6,
-4 + stage-1 logit sets as input) — printed by `bench/model_bench.py` and checked in tests:
+Parameter counts of the full π = 2 pruner (C = 128; stage 1 k = 9 on 4 input channels; stage 2
+k = 6 on 4 + 1 channels) — printed by `bench/model_bench.py`, pinned in tests/test_model.py:
 
-corrformer-small (paper: 2.51 M) = 2,475,165 (−1.4 %); corrformer-base (paper: 4.10 M) = 4,061,341 (−0.9 %)
-  per stage (stage 1 / stage 2): projection 896 / 1,024 · graph attention 50,586 / 50,559 · annular
-             conv 99,072 / 82,688 · 6 residual blocks on the local stream 201,216 · L layers × 396,544
-             · heads (below)
-  a *layer* is two flow-attention blocks (198,272 each): self-attention, then cross-attention
-  between the streams; both blocks are shared by the global and the local stream. This is what
-  makes Base − Small = 2 stages × 2 layers × 2 × 198,272 = 1.59 M, the paper's difference.
-  heads: stage 1 classifies with 3 residual blocks + 1×1 conv (100,737); stage 2 classifies with a
-  1×1 conv (129) and its weight head (3 residual blocks + conv → 2 channels) runs on the pruned half
-  (100,866).
+corrformer, interaction 'shared' (Eq. 9, the default), per stage (stage 1 / stage 2):
+  projection 896 / 1,024 · graph attention 50,586 / 50,559 · annular conv 99,072 / 82,688 ·
+  L flow-attention blocks × 198,272 (shared by both streams) · heads: stage 1 classifier
+  (3 residual blocks + 1×1 conv) 100,737; stage 2 classifier 1×1 conv 129 + weight head 100,866
+  Small (L = 2): 647,835 + 631,810 = 1,279,645   (paper: 2.51 M, −49 %)
+  Base  (L = 4): 1,044,379 + 1,028,354 = 2,072,733 (paper: 4.10 M, −49 %)
+  Base − Small = 2 stages × 2 layers × 198,272 = 793,088; the paper's difference, 1.59 M, is twice
+  that: 2 stages × 2 layers × 2 blocks. The most likely reason is that the paper's implementation
+  has two flow-attention blocks per layer and stage — one per stream (no weight sharing in the
+  count) or a self + a cross block (the rejected row (d), below) — which the text does not
+  describe. dcorr keeps Eq. 9 as written and reports the difference; no module is added to match.
+corrformer, interaction 'cross' (row (d): self then cross attention between the streams each layer,
+  both blocks shared, plus 6 residual blocks on the local stream): Small 2,475,165 (−1.4 %),
+  Base 4,061,341 (−0.9 %): what dcorr's encoder was before it followed Eq. 9.
 clnet (CLNet: 1,267,334) = 1,267,334: per stage 4 + 4 residual blocks around a DGCNN block, a
   linear logit, a spectral GCN steered by it, one more residual block; stage 2 adds a residual block
   and a 2-channel weight head.
@@ -30,24 +34,49 @@ from torch import nn
 from .blocks import AnnularConv, FlowBlock, GraphAttention, ResBlock, from_tokens, graph_feature, to_tokens
 
 
-class CorrFormer(nn.Module):
-    """Dual-stream encoder: a local stream (kNN graph → graph attention → annular conv → residual
-    blocks) and a global stream (the projected features), passed together through L layers of
-    weight-shared flow-attention blocks, then summed."""
+INTERACTIONS = ("shared", "cross")
 
-    def __init__(self, channels: int = 128, k: int = 9, layers: int = 2, heads: int = 4, local_blocks: int = 6):
+
+class CorrFormer(nn.Module):
+    """Dual-stream encoder, the paper's Eq. 9:  F = LTR(Proj(C)) + LTR(DGCNN(Proj(C))).
+
+    The global stream is the projected features; the local stream is DGCNN: a kNN graph in feature
+    space → graph attention → annular convolution (Eq. 7–8). LTR is L flow-attention transformer
+    blocks applied to each stream with the *same* weights ("implicit interaction through
+    weight-shared linear transformers"); the two results are summed.
+
+    interaction='cross' is the paper's rejected row (d) of Table "encoder", kept as an ablation: each
+    layer adds a cross-attention block between the streams (also shared), and six residual blocks
+    follow the annular convolution on the local stream (dcorr's earlier default).
+    """
+
+    def __init__(self, channels: int = 128, k: int = 9, layers: int = 2, heads: int = 4, interaction: str = "shared"):
         super().__init__()
-        self.k = k
+        if interaction not in INTERACTIONS:
+            raise ValueError(f"interaction {interaction!r}: one of {', '.join(INTERACTIONS)}")
+        self.k, self.interaction = k, interaction
         self.gattn = GraphAttention(channels, k)
         self.aconv = AnnularConv(channels, channels, k)
-        self.local = nn.Sequential(*[ResBlock(channels) for _ in range(local_blocks)])
+        if interaction == "cross":  # registered in the earlier model's order: same seed, same weights
+            self.local = nn.Sequential(*[ResBlock(channels) for _ in range(6)])
         self.self_blocks = nn.ModuleList(FlowBlock(channels, heads) for _ in range(layers))
-        self.cross_blocks = nn.ModuleList(FlowBlock(channels, heads) for _ in range(layers))
+        if interaction == "cross":
+            self.cross_blocks = nn.ModuleList(FlowBlock(channels, heads) for _ in range(layers))
+
+    def local_stream(self, x: torch.Tensor) -> torch.Tensor:
+        """DGCNN (Eq. 7–8): (B, C, N, 1) → (B, C, N, 1)."""
+        loc = self.aconv(self.gattn(x))
+        return self.local(loc) if self.interaction == "cross" else loc
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
         """x: (B, C, N, 1) → ((B, C, N, 1), [])."""
-        loc = self.local(self.aconv(self.gattn(x)))
-        g, h = to_tokens(x), to_tokens(loc)
+        B = x.shape[0]
+        g, h = to_tokens(x), to_tokens(self.local_stream(x))
+        if self.interaction == "shared":  # the same blocks on both streams: one batched pass
+            t = torch.cat([g, h], 0)
+            for blk in self.self_blocks:
+                t = blk(t)
+            return from_tokens(t[:B] + t[B:]), []
         for sa, ca in zip(self.self_blocks, self.cross_blocks):
             g, h = sa(g), sa(h)
             g, h = ca(g, h), ca(h, g)
@@ -98,7 +127,7 @@ class CLNetEncoder(nn.Module):
 class EncoderSpec:
     """How a pruner stage is built around an encoder family."""
 
-    make: Callable[[int, int], nn.Module]  # (channels, k) → encoder
+    make: Callable[[int, int, str], nn.Module]  # (channels, k, interaction) → encoder
     n_aux: int  # auxiliary logit sets the encoder returns
     cls_blocks: tuple[int, int]  # residual blocks before the classification conv: (first stage, final stage)
     ess_blocks: int  # residual blocks of the final stage's weight head
@@ -106,9 +135,10 @@ class EncoderSpec:
 
 
 ENCODERS: dict[str, EncoderSpec] = {
-    "corrformer-small": EncoderSpec(lambda c, k: CorrFormer(c, k, layers=2), 0, (3, 0), 3, False),
-    "corrformer-base": EncoderSpec(lambda c, k: CorrFormer(c, k, layers=4), 0, (3, 0), 3, False),
-    "clnet": EncoderSpec(lambda c, k: CLNetEncoder(c, k), 1, (0, 0), 1, True),
+    # § efficiency: "the number of transformer layers in the encoder is set to 2 (Small) and 4 (Base)"
+    "corrformer-small": EncoderSpec(lambda c, k, i: CorrFormer(c, k, layers=2, interaction=i), 0, (3, 0), 3, False),
+    "corrformer-base": EncoderSpec(lambda c, k, i: CorrFormer(c, k, layers=4, interaction=i), 0, (3, 0), 3, False),
+    "clnet": EncoderSpec(lambda c, k, i: CLNetEncoder(c, k), 1, (0, 0), 1, True),
 }
 
 

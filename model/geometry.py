@@ -33,15 +33,6 @@ def sym_epipolar(x: torch.Tensor, E: torch.Tensor) -> torch.Tensor:
     return num * (1.0 / (Ep1[..., 0] ** 2 + Ep1[..., 1] ** 2 + 1e-15) + 1.0 / (Etp2[..., 0] ** 2 + Etp2[..., 1] ** 2 + 1e-15))
 
 
-def sampson(x: torch.Tensor, E: torch.Tensor) -> torch.Tensor:
-    """Sampson distance (the paper's Eq. 15 form). x: (B, N, 4), E: (B, 3, 3) → (B, N)."""
-    ones = torch.ones_like(x[..., :1])
-    p1, p2 = torch.cat([x[..., :2], ones], -1), torch.cat([x[..., 2:], ones], -1)
-    Ep1, Etp2 = p1 @ E.transpose(1, 2), p2 @ E
-    num = (p2 * Ep1).sum(-1) ** 2
-    return num / (Ep1[..., 0] ** 2 + Ep1[..., 1] ** 2 + Etp2[..., 0] ** 2 + Etp2[..., 1] ** 2 + 1e-15)
-
-
 def gather_points(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     """x: (B, N, D), idx: (B, M) → (B, M, D)."""
     return torch.gather(x, 1, idx.unsqueeze(-1).expand(-1, -1, x.shape[-1]))

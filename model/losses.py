@@ -1,16 +1,18 @@
-"""Fine-tuning losses (CLNet classification with adaptive temperature; essential loss on virtual
-correspondences) and the CorrMAE pre-training loss."""
+"""Fine-tuning losses (CLNet classification with adaptive temperature; the paper's Eq. 15 essential
+loss on virtual correspondences) and the CorrMAE pre-training loss (Eq. 10–12)."""
 from __future__ import annotations
+
+import math
 
 import torch
 import torch.nn.functional as F
 
-from .geometry import sampson, sym_epipolar
+ESS_CLAMP = 0.1  # OANet / CLNet clamp each virtual correspondence's loss at geo_loss_margin = 0.1
 
 
 def classification_loss(logits: list[torch.Tensor], indices: list[torch.Tensor], gt_dist: torch.Tensor,
                         th: float = 1e-4) -> torch.Tensor:
-    """Σ over logit sets of BCE-with-logits(μ ⊙ logit, label), per set averaged over the batch.
+    """Σ over logit sets of BCE-with-logits(μ ⊙ logit, label), per set averaged over the batch (Eq. 14).
 
     gt_dist: (B, N) GT symmetric epipolar distance of each putative match; label = gt_dist < th.
     μ = exp(−|d − th| / th) for positives, 1 for negatives (CLNet's adaptive temperature); positives
@@ -29,21 +31,39 @@ def classification_loss(logits: list[torch.Tensor], indices: list[torch.Tensor],
     return total
 
 
-def essential_loss(e_hat: torch.Tensor, virt: torch.Tensor, clamp: float = 0.1, kind: str = "sym") -> torch.Tensor:
-    """mean(min(d(virt; ê), clamp)); virt: (B, V, 4) virtual correspondences consistent with the GT
-    pose. kind 'sym' (symmetric epipolar, as OANet/CLNet) or 'sampson' (the paper's Eq. 15)."""
-    d = (sym_epipolar if kind == "sym" else sampson)(virt.to(e_hat.dtype), e_hat)
-    return torch.clamp(d, max=clamp).mean()
+def essential_loss(e_hat: torch.Tensor, virt: torch.Tensor, e_gt: torch.Tensor, clamp: float = ESS_CLAMP) -> torch.Tensor:
+    """Eq. 15, averaged over the virtual correspondences p ↔ p′ (B, V, 4), each clamped at `clamp`:
+
+        (p′ᵀ Ê p)² / ((E p)₁² + (E p)₂² + (Eᵀ p′)₁² + (Eᵀ p′)₂²)
+
+    Ê (B, 3, 3): the last stage's estimate; E: the ground truth (both unit norm). As written, the
+    denominator is the GT's (a Sampson normalisation that Ê cannot shrink); the paper prints ‖Ep′‖,
+    read here as Eᵀp′, the epipolar line of p′ in image 1 (E p′ would not be a line of either image).
+    """
+    with torch.autocast(device_type=virt.device.type, enabled=False):
+        e_hat, e_gt = e_hat.float(), e_gt.float() / e_gt.float().flatten(1).norm(dim=1)[:, None, None]
+        x = virt.float()
+        ones = torch.ones_like(x[..., :1])
+        p1, p2 = torch.cat([x[..., :2], ones], -1), torch.cat([x[..., 2:], ones], -1)
+        num = (p2 * (p1 @ e_hat.transpose(1, 2))).sum(-1) ** 2
+        Ep1, Etp2 = p1 @ e_gt.transpose(1, 2), p2 @ e_gt
+        den = Ep1[..., 0] ** 2 + Ep1[..., 1] ** 2 + Etp2[..., 0] ** 2 + Etp2[..., 1] ** 2
+        return torch.clamp(num / (den + 1e-15), max=clamp).mean()
 
 
-def beta_schedule(step: int, start: int = 20000, beta: float = 0.5) -> float:
-    """Weight of the essential loss: 0 for the first `start` steps, then beta (paper: 20k, 0.5)."""
+def ess_start(steps: int, fraction: float = 0.04) -> int:
+    """First step with β > 0: the paper's 20 k of 500 k iterations is 4 % of the run."""
+    return math.ceil(fraction * steps)
+
+
+def beta_schedule(step: int, start: int, beta: float = 0.5) -> float:
+    """Weight of the essential loss: 0 for steps before `start`, then beta (paper: 0.5)."""
     return 0.0 if step < start else beta
 
 
 def corrmae_loss(pred_a: torch.Tensor, pred_b: torch.Tensor, gt: torch.Tensor, lam: float = 0.1,
                  use_dist: bool = True) -> dict[str, torch.Tensor]:
-    """L_rec^A + L_rec^B + λ·L_dist.
+    """L_rec^A + L_rec^B + λ·L_dist (Eq. 10–12).
 
     pred_a: (B, M, 2) reconstructed image-A keypoints, pred_b: (B, M, 2) image-B keypoints,
     gt: (B, M, 4) the masked correspondences. L_rec: squared L2 per keypoint, averaged. L_dist: L1

@@ -20,6 +20,7 @@ from .geometry import gather_points, sym_epipolar, weighted_eight_point
 class PrunerConf:
     encoder: str = "corrformer-small"  # a name in ENCODERS
     channels: int = 128
+    interaction: str = "shared"  # CorrFormer: shared (Eq. 9) | cross (Table "encoder" row (d))
     knn: tuple[int, ...] = (9, 6)  # k of each stage's kNN graph; len = number of stages π
     keep: float = 0.5  # fraction kept between stages and before the weight head
     verify_th: float = 1e-4  # full-size verification: inlier if symmetric epipolar distance < th
@@ -30,12 +31,12 @@ def _head(blocks: int, channels: int, out: int, shortcut: bool) -> nn.Sequential
 
 
 class Stage(nn.Module):
-    def __init__(self, encoder: str, in_ch: int, channels: int, k: int, final: bool):
+    def __init__(self, encoder: str, in_ch: int, channels: int, k: int, final: bool, interaction: str = "shared"):
         super().__init__()
         spec = encoder_spec(encoder)
         self.final = final
         self.proj = nn.Sequential(nn.Conv2d(in_ch, channels, 1), nn.BatchNorm2d(channels), nn.ReLU())
-        self.encoder = spec.make(channels, k)
+        self.encoder = spec.make(channels, k, interaction)
         self.cls_head = _head(spec.cls_blocks[1 if final else 0], channels, 1, spec.shortcut_conv)
         if final:
             self.ess_head = _head(spec.ess_blocks, channels, 2, spec.shortcut_conv)
@@ -66,7 +67,8 @@ class Pruner(nn.Module):
         spec = encoder_spec(conf.encoder)
         n_sets = spec.n_aux + 1
         self.stages = nn.ModuleList(
-            Stage(conf.encoder, 4 if s == 0 else 4 + n_sets, conf.channels, k, final=s == len(conf.knn) - 1)
+            Stage(conf.encoder, 4 if s == 0 else 4 + n_sets, conf.channels, k, final=s == len(conf.knn) - 1,
+                  interaction=conf.interaction)
             for s, k in enumerate(conf.knn))
 
     def forward(self, corr: torch.Tensor) -> dict:
@@ -106,6 +108,17 @@ class Pruner(nn.Module):
         dist = sym_epipolar(corr.to(e_hat.dtype), e_hat)
         return {"logits": logits, "indices": indices, "e_hat": e_hat, "weights": weights, "weight_idx": top_idx,
                 "dist": dist, "inlier": dist < self.conf.verify_th}
+
+
+    @torch.no_grad()
+    def predict(self, x) -> tuple:
+        """One pair in network coordinates, (N, 4) numpy → (symmetric epipolar distance (N,) under Ê,
+        Ê (3, 3)), numpy float64. The entry point the build's pruner filter uses."""
+        import numpy as np
+
+        device = next(self.parameters()).device
+        out = self(torch.as_tensor(np.asarray(x, np.float32))[None].to(device))
+        return out["dist"][0].double().cpu().numpy(), out["e_hat"][0].double().cpu().numpy()
 
 
 def load_encoder_weights(pruner: Pruner, state: dict[str, torch.Tensor]) -> tuple[list[str], list[str]]:

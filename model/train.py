@@ -22,10 +22,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from dcorr.manifests.schema import dcorr_version
+
+from .checkpoint import init_pruner, load_checkpoint, save_checkpoint
 from .corrmae import CorrMAE, CorrMAEConf
-from .data import LoaderConf, make_loader
-from .losses import beta_schedule, classification_loss, essential_loss
-from .pruner import Pruner, PrunerConf, load_encoder_weights
+from .data import LoaderConf, LoaderStarved, make_loader
+from .losses import beta_schedule, classification_loss, ess_start, essential_loss
+from .pruner import Pruner, PrunerConf
+from .runtime import pick_device
 
 
 @dataclass(frozen=True)
@@ -39,32 +43,17 @@ class TrainConf:
     lr: float = 1e-3
     weight_decay: float = 0.05  # pretrain (AdamW); finetune uses Adam without decay
     warmup: int = 100  # pretrain: linear warm-up steps before the cosine decay
-    ess_start: int = 20000  # finetune: β = 0 before this step, ess_beta after (paper: 20k, 0.5)
+    ess_warmup: float = 0.04  # finetune: β = 0 for this fraction of the steps (paper: 20 k of 500 k), then ess_beta
     ess_beta: float = 0.5
     init: str | None = None  # finetune: CorrMAE (or pruner) checkpoint to start from
+    partial_init: bool = False  # accept an --init that fills less than the whole stage-1 encoder
     save_every: int = 500
     log_every: int = 1
     seed: int = 0
     device: str = "auto"
     resume: bool = False
     max_steps_this_run: int | None = None  # stop early (tests simulate an interruption)
-
-
-def dcorr_version() -> str:
-    from importlib import metadata
-
-    try:
-        return metadata.version("dcorr")
-    except metadata.PackageNotFoundError:
-        return "0+unknown"
-
-
-def pick_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name == "cuda" and not torch.cuda.is_available():
-        raise RuntimeError("--device cuda but no CUDA device is available")
-    return torch.device(name)
+    preset: str = ""  # the named preset these values started from (pipelines/presets.py)
 
 
 def _dist_setup(device: torch.device) -> tuple[int, int]:
@@ -90,37 +79,16 @@ def _set_rng_state(st: dict) -> None:
         torch.cuda.set_rng_state_all(st["cuda"])
 
 
-def save_checkpoint(path: Path, **payload) -> None:
-    """Atomic: write beside, fsync, rename."""
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    with open(tmp, "wb") as f:
-        torch.save(payload, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def load_checkpoint(path: str | Path) -> dict:
-    return torch.load(path, map_location="cpu", weights_only=True)
-
-
 def _jsonable(conf) -> dict:
     return json.loads(json.dumps(asdict(conf), default=str))
 
 
-def build_model(conf: TrainConf) -> torch.nn.Module:
+def build_model(conf: TrainConf, log=print) -> torch.nn.Module:
     if conf.kind == "pretrain":
         return CorrMAE(conf.mae)
     model = Pruner(conf.pruner)
     if conf.init:
-        ck = load_checkpoint(conf.init)
-        state = ck["model"]
-        if ck.get("kind") == "finetune":
-            model.load_state_dict(state)
-        else:
-            loaded, _ = load_encoder_weights(model, state)
-            if not loaded:
-                raise ValueError(f"{conf.init}: no encoder weight fits the pruner (encoder/channels differ?)")
+        log(init_pruner(model, load_checkpoint(conf.init), conf.init, conf.partial_init))
     return model
 
 
@@ -136,104 +104,155 @@ def _lr_lambda(conf: TrainConf):
 
 
 def _step_loss(model, batch, conf: TrainConf, step: int) -> tuple[torch.Tensor, dict]:
-    if conf.kind == "pretrain":
-        out = model(batch["corr"])
-        return out["loss"], {"rec_a": out["rec_a"].item(), "rec_b": out["rec_b"].item(), "dist": out["dist"].item()}
     out = model(batch["corr"])
+    if conf.kind == "pretrain":
+        return out["loss"], {"rec_a": out["rec_a"].item(), "rec_b": out["rec_b"].item(), "dist": out["dist"].item(),
+                             "m": int(batch["corr"].shape[1])}
     cls = classification_loss(out["logits"], out["indices"], batch["gt_err"])
-    ess = essential_loss(out["e_hat"], batch["virt"])
-    beta = beta_schedule(step, conf.ess_start, conf.ess_beta)
+    ess = essential_loss(out["e_hat"], batch["virt"], batch["E"])
+    beta = beta_schedule(step, ess_start(conf.steps, conf.ess_warmup), conf.ess_beta)
     return cls + beta * ess, {"cls": cls.item(), "ess": ess.item(), "beta": beta}
+
+
+class _Run:
+    """One training job's state: model, optimiser, scheduler, step, outputs."""
+
+    def __init__(self, conf: TrainConf, quiet: bool):
+        self.conf, self.quiet = conf, quiet
+        self.device = pick_device(conf.device)
+        self.rank, self.world = _dist_setup(self.device)
+        self.out = Path(conf.out)
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.last = self.out / "last.ckpt"
+        torch.manual_seed(conf.seed + self.rank)
+        np.random.seed(conf.seed + self.rank)
+        random.seed(conf.seed + self.rank)
+        self.model = build_model(conf, log=(lambda m: None) if quiet or self.rank else print).to(self.device)
+        if conf.kind == "pretrain":
+            self.opt = torch.optim.AdamW(self.model.parameters(), lr=conf.lr, weight_decay=conf.weight_decay)
+        else:  # lr 1e-3 at batch 32, scaled linearly
+            self.opt = torch.optim.Adam(self.model.parameters(), lr=conf.lr * conf.loader.batch * self.world / 32)
+        self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, _lr_lambda(conf))
+        self.step = self._resume()
+        self.net = self.model
+        if self.world > 1:
+            ids = [self.device.index] if self.device.type == "cuda" else None
+            self.net = torch.nn.parallel.DistributedDataParallel(self.model, device_ids=ids)
+        self.amp = (torch.autocast("cuda", dtype=torch.bfloat16) if self.device.type == "cuda"
+                    else torch.autocast("cpu", enabled=False))
+        self.seen_urls: set[str] = set()
+        self.t0, self.n_samples = time.perf_counter(), 0
+
+    def _resume(self) -> int:
+        if self.conf.resume and self.last.exists():
+            ck = load_checkpoint(self.last)
+            self.model.load_state_dict(ck["model"])
+            self.opt.load_state_dict(ck["optimizer"])
+            self.sched.load_state_dict(ck["scheduler"])
+            _set_rng_state(ck["rng"][self.rank] if isinstance(ck["rng"], list) else ck["rng"])
+            return int(ck["step"])
+        if self.last.exists():
+            raise FileExistsError(f"{self.last} exists: pass --resume to continue it, or use a new --out")
+        return 0
+
+    def train_step(self, batch: dict) -> dict:
+        self.seen_urls.update(batch.pop("url"))
+        batch = {k: v.to(self.device, non_blocking=True) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
+        self.model.train()
+        with self.amp:
+            loss, parts = _step_loss(self.net, batch, self.conf, self.step)
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.opt.step()
+        self.sched.step()
+        self.step += 1
+        self.n_samples += batch["corr"].shape[0]
+        return {"step": self.step, "loss": loss.item(), "lr": self.sched.get_last_lr()[0], **parts}
+
+    def save(self) -> None:
+        rng = _rng_state()
+        if self.world > 1:  # every rank's RNG state, so each resumes its own stream
+            gathered = [None] * self.world
+            torch.distributed.all_gather_object(gathered, rng)
+            rng = gathered
+        if self.rank == 0:
+            save_checkpoint(self.last, model=self.model.state_dict(), optimizer=self.opt.state_dict(),
+                            scheduler=self.sched.state_dict(), step=self.step, rng=rng, config=_jsonable(self.conf),
+                            kind=self.conf.kind, dcorr_version=dcorr_version())
+
+
+def _one_line(e: BaseException) -> str:
+    """A loader failure inside a DataLoader worker arrives with the worker's traceback: keep its message."""
+    lines = [ln for ln in str(e).splitlines() if ln.strip()]
+    for ln in reversed(lines):
+        if "LoaderStarved:" in ln:
+            return ln.split("LoaderStarved:", 1)[1].strip()
+    return lines[-1] if lines else type(e).__name__
+
+
+def _progress(conf: TrainConf, disabled: bool):
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    label = f"{conf.kind}" + (f" ({conf.preset})" if conf.preset else "")
+    cols = (TextColumn(f"[bold]{label}"), BarColumn(), MofNCompleteColumn(), TextColumn("loss {task.fields[loss]}"),
+            TextColumn("{task.fields[sps]} samples/s"), TimeRemainingColumn())
+    return Progress(*cols, disable=disabled)
 
 
 def train(conf: TrainConf, quiet: bool = False) -> Path:
     """Run (or resume) a training job; returns the path of the last checkpoint."""
-    device = pick_device(conf.device)
-    rank, world = _dist_setup(device)
-    out = Path(conf.out)
-    out.mkdir(parents=True, exist_ok=True)
-    last = out / "last.ckpt"
-    torch.manual_seed(conf.seed + rank)
-    np.random.seed(conf.seed + rank)
-    random.seed(conf.seed + rank)
-    model = build_model(conf).to(device)
-    if conf.kind == "pretrain":
-        opt = torch.optim.AdamW(model.parameters(), lr=conf.lr, weight_decay=conf.weight_decay)
-    else:  # lr 1e-3 at batch 32, scaled linearly
-        opt = torch.optim.Adam(model.parameters(), lr=conf.lr * conf.loader.batch * world / 32)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_lambda(conf))
-    step = 0
-    if conf.resume and last.exists():
-        ck = load_checkpoint(last)
-        model.load_state_dict(ck["model"])
-        opt.load_state_dict(ck["optimizer"])
-        sched.load_state_dict(ck["scheduler"])
-        step = int(ck["step"])
-        _set_rng_state(ck["rng"][rank] if isinstance(ck["rng"], list) else ck["rng"])
-    elif last.exists() and not conf.resume:
-        raise FileExistsError(f"{last} exists: pass --resume to continue it, or use a new --out")
-    net = model
-    if world > 1:
-        net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
-    amp = (torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda"
-           else torch.autocast("cpu", enabled=False))
+    run = _Run(conf, quiet)
     lconf = replace(conf.loader, seed=conf.seed)
-    per_epoch = lconf.epoch_batches
-    metrics = open(out / f"metrics{'' if rank == 0 else f'.rank{rank}'}.jsonl", "a")
-    tb = _tensorboard(out / "tb") if rank == 0 else None
-    (out / "config.json").write_text(json.dumps({"train": _jsonable(conf), "dcorr_version": dcorr_version()},
-                                                indent=2))
-    stop_at = conf.steps if conf.max_steps_this_run is None else min(conf.steps, step + conf.max_steps_this_run)
-    seen_urls: set[str] = set()
-    t0, n_samples = time.perf_counter(), 0
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+    metrics = open(run.out / f"metrics{'' if run.rank == 0 else f'.rank{run.rank}'}.jsonl", "a")
+    tb = _tensorboard(run.out / "tb") if run.rank == 0 else None
+    (run.out / "config.json").write_text(json.dumps({"train": _jsonable(conf), "dcorr_version": dcorr_version()},
+                                                    indent=2))
+    stop_at = conf.steps if conf.max_steps_this_run is None else min(conf.steps, run.step + conf.max_steps_this_run)
+    try:
+        with _progress(conf, quiet or run.rank != 0) as bar:
+            task = bar.add_task(conf.kind, total=conf.steps, completed=run.step, loss="-", sps="-")
+            while run.step < stop_at:
+                _epoch(run, lconf, stop_at, metrics, tb, lambda r, sps: bar.update(
+                    task, completed=r["step"], loss=f"{r['loss']:.4f}", sps=f"{sps:.1f}"))
+    except (LoaderStarved, RuntimeError) as e:
+        if isinstance(e, LoaderStarved) or "LoaderStarved" in str(e):
+            raise LoaderStarved(f"{conf.kind}: {_one_line(e)}") from None
+        raise
+    finally:
+        metrics.close()
+        if tb is not None:
+            tb.close()
+    (run.out / f"shards_seen{'' if run.rank == 0 else f'.rank{run.rank}'}.json").write_text(
+        json.dumps(sorted(run.seen_urls)))
+    return run.last
 
-    cols = (TextColumn(f"[bold]{conf.kind}"), BarColumn(), MofNCompleteColumn(), TextColumn("loss {task.fields[loss]}"),
-            TextColumn("{task.fields[sps]} samples/s"), TimeRemainingColumn())
-    with Progress(*cols, disable=quiet or rank != 0) as bar:
-        task = bar.add_task(conf.kind, total=conf.steps, completed=step, loss="-", sps="-")
-        while step < stop_at:
-            epoch, skip = divmod(step, per_epoch) if lconf.resampled else (step // per_epoch, 0)
-            loader = make_loader(lconf, epoch, pin_memory=device.type == "cuda")
-            got_any = False
-            for b_i, batch in enumerate(loader):
-                if b_i < skip:
-                    continue  # fast-forward to the resumed position (same data order)
-                got_any = True
-                seen_urls.update(batch.pop("url"))
-                batch = {k: v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v
-                         for k, v in batch.items()}
-                model.train()
-                with amp:
-                    loss, parts = _step_loss(net, batch, conf, step)
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                opt.step()
-                sched.step()
-                step += 1
-                n_samples += batch["corr"].shape[0]
-                rec = {"step": step, "loss": loss.item(), "lr": sched.get_last_lr()[0], **parts}
-                if step % conf.log_every == 0:
-                    metrics.write(json.dumps(rec) + "\n")
-                    metrics.flush()
-                    if tb is not None:
-                        for k, v in rec.items():
-                            if k != "step" and isinstance(v, (int, float)):
-                                tb.add_scalar(f"{conf.kind}/{k}", v, step)
-                sps = n_samples * world / (time.perf_counter() - t0)
-                bar.update(task, completed=step, loss=f"{rec['loss']:.4f}", sps=f"{sps:.1f}")
-                if step % conf.save_every == 0 or step == stop_at:
-                    _save(last, model, opt, sched, step, conf, rank, world)
-                if step >= stop_at:
-                    break
-            if not got_any:
-                raise RuntimeError(f"no usable samples in {list(lconf.shards)} for {conf.kind} "
-                                   f"(skips: {getattr(getattr(loader, 'dcorr_transform', None), 'skips', {})})")
-    metrics.close()
-    if tb is not None:
-        tb.close()
-    (out / f"shards_seen{'' if rank == 0 else f'.rank{rank}'}.json").write_text(json.dumps(sorted(seen_urls)))
-    return last
+
+def _epoch(run: _Run, lconf: LoaderConf, stop_at: int, metrics, tb, show) -> None:
+    """One loader epoch (or the part of it a resumed run has left)."""
+    per_epoch = lconf.epoch_batches
+    epoch, skip = divmod(run.step, per_epoch) if lconf.resampled else (run.step // per_epoch, 0)
+    loader = make_loader(lconf, epoch, pin_memory=run.device.type == "cuda")
+    got_any = False
+    for b_i, batch in enumerate(loader):
+        if b_i < skip:
+            continue  # fast-forward to the resumed position (same data order)
+        got_any = True
+        rec = run.train_step(batch)
+        if run.step % run.conf.log_every == 0:
+            metrics.write(json.dumps(rec) + "\n")
+            metrics.flush()
+            if tb is not None:
+                for k, v in rec.items():
+                    if k != "step" and isinstance(v, (int, float)):
+                        tb.add_scalar(f"{run.conf.kind}/{k}", v, run.step)
+        show(rec, run.n_samples * run.world / (time.perf_counter() - run.t0))
+        if run.step % run.conf.save_every == 0 or run.step == stop_at:
+            run.save()
+        if run.step >= stop_at:
+            return
+    if not got_any:
+        reader = getattr(loader, "dcorr_reader", None)
+        raise LoaderStarved(reader.why() if reader else f"no usable samples in {list(lconf.shards)}")
 
 
 def _tensorboard(path: Path):
@@ -243,14 +262,3 @@ def _tensorboard(path: Path):
     except ImportError:
         return None
     return SummaryWriter(str(path))
-
-
-def _save(path, model, opt, sched, step, conf, rank, world) -> None:
-    rng = _rng_state()
-    if world > 1:  # every rank's RNG state, so each resumes its own stream
-        gathered = [None] * world
-        torch.distributed.all_gather_object(gathered, rng)
-        rng = gathered
-    if rank == 0:
-        save_checkpoint(path, model=model.state_dict(), optimizer=opt.state_dict(), scheduler=sched.state_dict(),
-                        step=step, rng=rng, config=_jsonable(conf), kind=conf.kind, dcorr_version=dcorr_version())

@@ -1,41 +1,73 @@
-"""`dcorr build`: plan work units from sources, run them in a process pool, summarise.
+"""`dcorr build`: validate, plan work units from sources, distribute them, summarise.
 
-reader (sources.probe + pairs) → units → workers (datagen.worker.run_unit, each writes its own
-shard + manifest) → this process only tracks progress and writes DIR/dataset.json.
+reader (sources.probe + pairs) → units → distributor (local pool or Ray; each unit's worker writes
+its own shard + manifest) → this process only tracks progress and writes DIR/dataset.json.
+Everything that can be checked is checked before the first write into --out.
 """
 from __future__ import annotations
 
 import json
-import multiprocessing as mp
 import os
 import shutil
-import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from dcorr.datagen.filters import FILTERS, FilterConf
 from dcorr.datagen.matchers import LEARNED, MatcherConf, resolve
-from dcorr.datagen.pairs import PairConf, chunk_pairs, select_pairs
+from dcorr.datagen.importers import ImporterError
+from dcorr.datagen.pairs import PairConf, by_second, cap, chunk_pairs, select_pairs
 from dcorr.datagen.sources import SourceSpec, discover, probe, source_id
-from dcorr.datagen.worker import Unit, UnitConf, record_source_failure, run_unit
-from dcorr.datagen.writer import unit_done
-from dcorr.manifests.schema import SCHEMA_VERSION, dcorr_version
+from dcorr.datagen.sources.posed import PosedError
+from dcorr.datagen.worker import Unit, UnitConf, record_source_failure
+from dcorr.manifests.layout import OWN, DatasetError, Layout, hold, unit_name, write_json
+from dcorr.manifests.reader import Dataset, summary_doc
+
+from . import distribute
+
+COMPACT_AT = 256  # unit manifests at the end of a build before they are compacted into few files
 
 
 @dataclass(frozen=True)
 class BuildConf:
     sources: tuple[str, ...]
-    unit: UnitConf = field(default_factory=lambda: UnitConf(MatcherConf(), FilterConf()))
+    unit: UnitConf = field(default_factory=UnitConf)
     pairs: PairConf = field(default_factory=PairConf)
-    unit_pairs: int = 128  # pairs per work unit (one unit → one manifest, usually one shard)
-    domain: str = ""
-    sfm: bool = False  # run pycolmap SfM on image folders / videos first and use it as GT
-    sfm_stride: int = 10  # videos: frames given to SfM
-
-    weight: float = 1.0  # mixtures: relative sampling weight of this part's shards in the loader
+    unit_pairs: int = field(default=128, metadata={"flag": "unit-pairs", "min": 1,
+                                                   "help": "pairs per work unit (unit → one manifest + shard(s))"})
+    domain: str = field(default="", metadata={"flag": "domain", "help": "tag recorded in the manifest (stats --by domain)"})
+    sfm: bool = field(default=False, metadata={"flag": "sfm", "help":
+                      "run pycolmap SfM on image folders / sampled video frames and use it as GT"})
+    sfm_stride: int = field(default=10, metadata={"flag": "sfm-stride", "min": 1, "help": "--sfm on videos: every Nth frame"})
+    weight: float = field(default=1.0, metadata={"flag": "weight", "min": 0.0, "cli": False, "help":
+                          "mixtures: relative sampling weight of this part's pairs in the loader (spec files)"})
 
     def to_json(self) -> dict:
         return asdict(self)
+
+
+@dataclass(frozen=True)
+class ExecConf:
+    """How a build runs — recorded in dataset.json, never compared: resuming with other execution
+    options is the same build, and the bytes do not depend on them."""
+
+    workers: int | None = field(default=None, metadata={"flag": "workers", "min": 1, "spec": False,
+                                                        "help": "local processes (default: CPU count; 1 on CUDA)"})
+    device: str = field(default="auto", metadata={"flag": "device", "spec": False,
+                                                  "help": "learned matchers / pruner filter: auto | cpu | cuda[:N]"})
+    batch: int = field(default=8, metadata={"flag": "batch", "min": 1, "spec": False,
+                                            "help": "learned matchers on CUDA: pairs per forward pass"})
+    executor: str = field(default="local", metadata={"flag": "executor", "choices": ("local", "ray"), "spec": False,
+                          "help": "local (process pool) | ray (one task per unit; --out must be storage every node sees)"})
+    ray_address: str | None = field(default=None, metadata={"flag": "ray-address", "spec": False, "help":
+                                    "--executor ray: auto | HOST:PORT of a running cluster (default: start a local one)"})
+    gpus_per_task: float | None = field(default=None, metadata={"flag": "gpus-per-task", "min": 0.0, "spec": False, "help":
+                                        "--executor ray: GPU share per unit (default 1 for learned matchers with CUDA)"})
+
+    @property
+    def runtime(self):
+        from dcorr.datagen.matchers import Runtime
+
+        return Runtime(self.device, self.batch)
 
 
 @dataclass(frozen=True)
@@ -51,6 +83,8 @@ class Mixture:
 
 class BuildError(RuntimeError):
     """A build that cannot start (bad option, config clash with an existing DIR)."""
+
+
 
 
 def validate(conf: BuildConf) -> BuildConf:
@@ -73,198 +107,230 @@ def validate(conf: BuildConf) -> BuildConf:
     return replace(conf, unit=replace(conf.unit, matcher=replace(conf.unit.matcher, name=name)))
 
 
-def plan(conf: BuildConf, out: Path, first: int = 0, quiet: bool = False) -> tuple[list[Unit], list[tuple[Unit, str, str]]]:
+def _check_device(device: str) -> None:
+    if device.startswith("cuda"):
+        import torch
+
+        if not torch.cuda.is_available():
+            raise BuildError("--device cuda asked for, but torch sees no CUDA device (use --device cpu or auto)")
+    elif device not in ("auto", "cpu"):
+        raise BuildError(f"--device {device!r}: auto, cpu or cuda[:N]")
+
+
+def _plan_source(conf: BuildConf, spec: SourceSpec, sid: str, out: Path, quiet: bool):
+    """→ (spec, info) ready to pair; may convert COLMAP / run SfM (written under DIR/sources, DIR/sfm)."""
+    if conf.sfm and spec.kind in ("images", "video"):
+        spec = _sfm_source(spec, sid, out, conf, quiet)
+    if spec.kind == "colmap":  # → a posed JSON with covisibility pairs, kept beside the dataset
+        from dcorr.datagen.importers import colmap_to_posed
+
+        lay = Layout(out)
+        lay.sources.mkdir(exist_ok=True)
+        posed_json = lay.source_json(sid, "posed")
+        stats = colmap_to_posed(spec.path, spec.files[0], posed_json, min_covisible=conf.pairs.min_covisible)
+        spec = SourceSpec("posed", str(posed_json))
+        write_json(lay.source_json(sid, "colmap"), stats)
+    return spec, probe(spec)
+
+
+def _overlap_pairs(conf: BuildConf, spec: SourceSpec, info: dict) -> list[tuple[tuple[int, int], float]]:
+    """--pairs overlap: stored covisibility overlaps (COLMAP, MegaDepth), else the depth-reprojection
+    overlap of candidate pairs (explicit ones, or every pair of the stride-sampled frames)."""
+    from dcorr.datagen.overlap import overlap
+    from dcorr.datagen.pairs import in_range, overlap_candidates
+    from dcorr.datagen.sources import views
+
+    pc, seed = conf.pairs, conf.unit.seed
+    lo, hi = pc.overlap
+    explicit, stored = info.get("pairs"), info.get("overlap") or {}
+    if explicit and stored:
+        return in_range(explicit, lambda i, j: stored.get((i, j)), lo, hi, pc.max_pairs, seed)
+    cands = explicit or overlap_candidates(info["n_frames"], info.get("fps"), pc)
+    vs = views(spec, sorted({f for p in cands for f in p}), seed)
+    score = lambda i, j: overlap(vs[i], vs[j]) if vs.get(i) and vs.get(j) else None  # noqa: E731
+    return in_range(cands, score, lo, hi, pc.max_pairs, seed)
+
+
+def _pairs(conf: BuildConf, spec: SourceSpec, info: dict) -> list[tuple[tuple[int, int], float | None]]:
+    """(pair, overlap or None), sorted by (j, i)."""
+    if conf.pairs.mode == "overlap":
+        return _overlap_pairs(conf, spec, info)
+    if info.get("pairs") is not None:  # explicit pairs (stereo rigs, covisibility)
+        stored = info.get("overlap") or {}
+        return [(p, stored.get(p)) for p in by_second(cap(info["pairs"], conf.pairs.max_pairs, conf.unit.seed))]
+    return [(p, None) for p in select_pairs(info["n_frames"], info.get("fps"), conf.pairs, conf.unit.seed)]
+
+
+def plan(conf: BuildConf, out: Path, first: int = 0, quiet: bool = False,
+         specs: list[SourceSpec] | None = None) -> tuple[list[Unit], list[tuple[Unit, str, str]]]:
     """Units to run, plus sources that failed to plan (unit, status, error). Cheap: no decoding.
     first: index of this part's first source (source ids stay unique across a mixture's parts)."""
     units, failed = [], []
-    for k, spec in enumerate(discover(list(conf.sources)), start=first):
+    for k, spec in enumerate(specs if specs is not None else discover(list(conf.sources)), start=first):
         sid = source_id(k, spec)
-        placeholder = Unit(f"{sid}-u00000", spec, sid, conf.domain, ())
+        placeholder = Unit(unit_name(sid, 0), spec, sid, conf.domain, ())
         if spec.kind == "invalid":
-            failed.append((placeholder, "no_media", spec.error))
+            failed.append((placeholder, spec.status or "no_media", spec.error))
             continue
         try:
-            if conf.sfm and spec.kind in ("images", "video"):
-                spec = _sfm_source(spec, sid, out, conf, quiet)
-            if spec.kind == "colmap":  # → a posed JSON with covisibility pairs, kept beside the dataset
-                from dcorr.datagen.importers import colmap_to_posed
-
-                posed_json = out / "sources" / f"{sid}.posed.json"
-                stats = colmap_to_posed(spec.path, spec.files[0], posed_json, min_covisible=conf.pairs.min_covisible)
-                spec = SourceSpec("posed", str(posed_json))
-                placeholder = Unit(f"{sid}-u00000", spec, sid, conf.domain, ())
-                (out / "sources" / f"{sid}.colmap.json").write_text(json.dumps(stats, indent=2))
-            info = probe(spec)
+            spec, info = _plan_source(conf, spec, sid, out, quiet)
+            pairs = _pairs(conf, spec, info)
+        except (PosedError, ImporterError, DatasetError) as e:  # a malformed source file: its own sentence
+            failed.append((placeholder, "error", str(e)[:400]))
+            continue
         except Exception as e:  # noqa: BLE001 - zero-byte, truncated, not a video at all
             failed.append((placeholder, "decode_error", f"{type(e).__name__}: {e}".strip()[:300]))
             continue
-        if info.get("pairs") is not None:  # explicit pairs (stereo rigs, covisibility)
-            pairs = info["pairs"]
-            if conf.pairs.max_pairs is not None and len(pairs) > conf.pairs.max_pairs:
-                import numpy as np
-
-                keep = np.sort(np.random.default_rng(conf.unit.seed).choice(len(pairs), conf.pairs.max_pairs, replace=False))
-                pairs = [pairs[k] for k in keep]
-            pairs = sorted(pairs, key=lambda p: (p[1], p[0]))
-        else:
-            pairs = select_pairs(info["n_frames"], info.get("fps"), conf.pairs, conf.unit.seed)
         if not pairs:
-            failed.append((placeholder, "too_few_frames", f"{info['n_frames']} frame(s): no pair possible"))
+            why = (f"no candidate pair has an overlap in {conf.pairs.overlap[0]}:{conf.pairs.overlap[1]}"
+                   if conf.pairs.mode == "overlap" else f"{info['n_frames']} frame(s): no pair possible")
+            failed.append((placeholder, "too_few_frames", why))
             continue
         for c, chunk in enumerate(chunk_pairs(pairs, conf.unit_pairs)):
-            units.append(Unit(f"{sid}-u{c:05d}", spec, sid, conf.domain, tuple(chunk), info.get("fps")))
+            units.append(Unit(unit_name(sid, c), spec, sid, conf.domain, tuple(p for p, _ in chunk), info.get("fps"),
+                              tuple(o for _, o in chunk)))
     return units, failed
 
 
 def _sfm_source(spec: SourceSpec, sid: str, out: Path, conf: BuildConf, quiet: bool = False) -> SourceSpec:
     """Run (or reuse) pycolmap SfM for an image folder or video; returns a colmap spec."""
     from dcorr.datagen.importers import run_sfm, video_frames
+    from dcorr.manifests.reader import local_path
 
-    work = out / "sfm" / sid
+    lay = Layout(out)
+    work = lay.sfm_work(sid)
     done = work / "model.json"
     if done.exists():
         info = json.loads(done.read_text())
-        return SourceSpec("colmap", info["model"], (info["images_dir"],))
+        return SourceSpec("colmap", local_path(info["model"], str(done), "model"),
+                          (local_path(info["images_dir"], str(done), "images_dir"),))
     frames = ([Path(f) for f in spec.files] if spec.kind == "images"
-              else video_frames(Path(spec.path), out / "sfm" / f"{sid}-frames", conf.sfm_stride))
+              else video_frames(Path(spec.path), lay.sfm_frames(sid), conf.sfm_stride))
     model, images, stats = run_sfm(frames, work, sequential=spec.kind == "video", quiet=quiet,
                                    seed=conf.unit.seed)
-    done.write_text(json.dumps({**stats, "model": str(model), "images_dir": str(images)}))
+    write_json(done, {**stats, "model": str(model), "images_dir": str(images)})
     return SourceSpec("colmap", str(model), (str(images),))
 
 
-_QUEUE = None
-_ONE_THREAD = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-
-
-def _init_worker(q):
-    global _QUEUE
-    _QUEUE = q
-
-
-def _run(args):
-    unit, uconf, out = args
-    return unit.name, run_unit(unit, uconf, out, _QUEUE.put)
-
-
-def _check_config(out: Path, conf: BuildConf) -> None:
-    meta = out / "dataset.json"
+def _check_config(out: Path, conf: BuildConf | Mixture) -> None:
+    meta = Layout(out).dataset_json
     if meta.exists():
-        old = json.loads(meta.read_text())
-        if old.get("config") != json.loads(json.dumps(conf.to_json())):
+        try:
+            old = json.loads(meta.read_text()).get("config")
+        except (ValueError, AttributeError):
+            raise BuildError(f"{meta}: not a readable dataset.json; use a new --out") from None
+        if old != json.loads(json.dumps(conf.to_json())):
             raise BuildError(f"{out} holds a dataset built with a different config; use a new --out or --overwrite")
 
 
+def _local_sources(specs: list[SourceSpec]) -> list[Path]:
+    paths = []
+    for s in specs:
+        if s.kind in ("video", "images", "posed", "colmap", "invalid"):
+            paths.append(Path(s.path).resolve())
+            paths += [Path(f).resolve() for f in s.files if s.kind == "colmap"]
+    return paths
+
+
+def prepare_out(out: Path, specs: list[SourceSpec], overwrite: bool) -> None:
+    """Refuse an --out that would mix with or destroy user data; clear only dcorr's own members."""
+    target = out.resolve()
+    for src in _local_sources(specs):
+        if target == src or src.is_relative_to(target) or target.is_relative_to(src):
+            raise BuildError(f"--out {out} overlaps the source {src}: dcorr never writes into or around its inputs")
+    if out.exists() and not out.is_dir():
+        raise BuildError(f"--out {out} exists and is not a folder")
+    lay = Layout(out)
+    if out.is_dir() and any(out.iterdir()):
+        foreign = lay.foreign()
+        if not lay.is_dataset() and not lay.manifests.is_dir():
+            raise BuildError(f"--out {out} is not empty and not a dcorr dataset (holds {', '.join(foreign[:5])}"
+                             f"{' …' if len(foreign) > 5 else ''}); use an empty or new folder")
+        if overwrite and foreign:
+            raise BuildError(f"--overwrite: {out} holds files dcorr did not write ({', '.join(foreign[:5])}"
+                             f"{' …' if len(foreign) > 5 else ''}); remove them yourself or use a new --out")
+        if overwrite:
+            for name in OWN:
+                p = out / name
+                shutil.rmtree(p) if p.is_dir() else (p.unlink() if p.exists() else None)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        lay.lock.touch()  # the lock file doubles as the write test
+    except OSError as e:
+        raise BuildError(f"--out {out}: cannot write there ({e.strerror or e})") from None
+
+
 def main(conf: BuildConf | Mixture, out: Path, workers: int | None = None, overwrite: bool = False,
-         quiet: bool = False) -> dict:
-    """Build (or resume) a dataset in `out`. Returns the summary also written to out/dataset.json."""
+         quiet: bool = False, execution: ExecConf | None = None) -> dict:
+    """Build (or resume) a dataset in `out`. Returns the summary also written to out/dataset.json.
+    Validation (options, device, weights, sources, --out) happens before anything is written."""
+    ex = execution or ExecConf(workers=workers)
     parts = tuple(validate(p) for p in (conf.parts if isinstance(conf, Mixture) else (conf,)))
     conf = Mixture(parts) if isinstance(conf, Mixture) else parts[0]
+    _check_device(ex.device)
     out = Path(out)
-    if overwrite and out.exists():
-        shutil.rmtree(out)
-    out.mkdir(parents=True, exist_ok=True)
-    _check_config(out, conf)
-    shutil.rmtree(out / ".tmp", ignore_errors=True)  # leftovers of a killed run: never visible, always redone
+    part_specs = [discover(list(p.sources)) for p in parts]  # a missing source stops here, before any write
+    prepare_out(out, [s for specs in part_specs for s in specs], overwrite)
+    with hold(out):
+        _check_config(out, conf)
+        return _build(conf, parts, part_specs, out, ex, quiet)
+
+
+def _tasks(parts, part_specs, out: Path, quiet: bool) -> tuple[list, dict]:
+    done = Dataset(out).done_units() if Layout(out).manifests.is_dir() else set()
     tasks, weights, first = [], {}, 0
-    for part in parts:
-        units, failed = plan(part, out, first, quiet)
-        first += len(discover(list(part.sources)))
+    for part, specs in zip(parts, part_specs):
+        units, failed = plan(part, out, first, quiet, specs)
+        first += len(specs)
         for unit, status, error in failed:
-            if not unit_done(out, unit.name):
+            if unit.name not in done:
                 record_source_failure(str(out), unit, part.unit, status, error)
         weights.update({u.source_id: part.weight for u in units})
-        tasks += [(u, part.unit) for u in units if not unit_done(out, u.name)]
-    _write_dataset_json(out, conf, done=False, weights=weights)
-    if workers is None and any(p.unit.matcher.name in LEARNED and p.unit.matcher.device != "cpu" for p in parts):
+        tasks += [(u, part.unit) for u in units if u.name not in done]
+    return tasks, weights
+
+
+def _build(conf, parts, part_specs, out: Path, ex: ExecConf, quiet: bool) -> dict:
+    lay = Layout(out)
+    shutil.rmtree(lay.tmp, ignore_errors=True)  # leftovers of a killed run: never visible, always redone
+    _write_dataset_json(out, conf, done=False, execution=ex)
+    tasks, weights = _tasks(parts, part_specs, out, quiet)
+    _write_dataset_json(out, conf, done=False, weights=weights, execution=ex)
+    total = sum(len(u.pairs) for u, _ in tasks)
+    try:
+        with distribute.sigterm_as_interrupt(), distribute.progress_bar(total, len(tasks), quiet) as advance:
+            if ex.executor == "ray":
+                from .ray_executor import run_ray
+
+                run_ray(tasks, str(out), ex, advance)
+            else:
+                distribute.run_local(tasks, str(out), _workers(parts, ex, len(tasks)), advance, ex.runtime)
+    except KeyboardInterrupt:
+        n = len(Dataset(out).done_units()) if lay.manifests.is_dir() else 0
+        raise distribute.Interrupted(f"interrupted: {n} units committed in {out}; re-run the same command to resume")
+    shutil.rmtree(lay.tmp, ignore_errors=True)
+    from dcorr.manifests.compact import compact
+
+    compact(out, min_files=COMPACT_AT)
+    return _write_dataset_json(out, conf, done=True, weights=weights, execution=ex)
+
+
+def _workers(parts, ex: ExecConf, n_tasks: int) -> int:
+    workers = ex.workers
+    if workers is None and ex.device != "cpu" and any(p.unit.matcher.name in LEARNED for p in parts):
         import torch
 
         workers = 1 if torch.cuda.is_available() else None  # one process owns the GPU and batches pairs
-    workers = max(1, min(workers or os.cpu_count() or 1, len(tasks) or 1))
-    total = sum(len(u.pairs) for u, _ in tasks)
-    _execute(tasks, out, workers, total, quiet)
-    shutil.rmtree(out / ".tmp", ignore_errors=True)
-    return _write_dataset_json(out, conf, done=True, weights=weights)
+    return max(1, min(workers or os.cpu_count() or 1, n_tasks or 1))
 
 
-def _execute(tasks: list[tuple[Unit, UnitConf]], out: Path, workers: int, total: int, quiet: bool) -> None:
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-
-    cols = (TextColumn("[bold]build"), BarColumn(), MofNCompleteColumn(), TextColumn("pairs"),
-            TextColumn("{task.fields[rate]} pairs/s"), TimeRemainingColumn())
-    with Progress(*cols, disable=quiet, transient=False) as bar:
-        task = bar.add_task("build", total=total, rate="-")
-        if workers == 1:
-            t0 = time.perf_counter()
-
-            def advance(n):
-                bar.advance(task, n)
-                bar.update(task, rate=f"{bar.tasks[task].completed / (time.perf_counter() - t0):.1f}")
-
-            for u, uconf in tasks:
-                run_unit(u, uconf, str(out), advance)
-            return
-        # forkserver: workers fork from a clean server that has imported the worker once (webdataset
-        # pulls in torch: ~1 s per spawned process), and never inherit this process's progress thread
-        ctx = mp.get_context("forkserver")
-        ctx.set_forkserver_preload(["dcorr.datagen.worker"])
-        q = ctx.Queue()
-        saved = {k: os.environ.get(k) for k in _ONE_THREAD}
-        os.environ.update(_ONE_THREAD)  # read by the server's BLAS / OpenMP at import: one thread per worker
-        try:
-            pool = ctx.Pool(workers, initializer=_init_worker, initargs=(q,), maxtasksperchild=64)
-        finally:
-            for k, v in saved.items():
-                os.environ.pop(k) if v is None else os.environ.__setitem__(k, v)
-        with pool:
-            pending = pool.imap_unordered(_run, [(u, uconf, str(out)) for u, uconf in tasks])
-            done = 0
-            while done < len(tasks):
-                try:
-                    pending.next(timeout=0.2)
-                    done += 1
-                except mp.TimeoutError:
-                    pass
-                _drain(q, bar, task)
-        _drain(q, bar, task)
-
-
-def _drain(q, bar, task) -> None:
-    n = 0
-    while True:
-        try:
-            n += q.get_nowait()
-        except Exception:  # noqa: BLE001 - queue.Empty from either queue kind
-            break
-    if n:
-        bar.advance(task, n)
-        t = bar.tasks[task]
-        if t.elapsed:
-            bar.update(task, rate=f"{t.completed / t.elapsed:.1f}")
-
-
-def _write_dataset_json(out: Path, conf: BuildConf | Mixture, done: bool, weights: dict | None = None) -> dict:
-    import pyarrow.compute as pc
-    import pyarrow.dataset as ds
-
-    counts: dict[str, int] = {}
-    n_units = 0
-    mdir = out / "manifests"
-    if mdir.exists() and any(mdir.glob("*.parquet")):
-        tab = ds.dataset(str(mdir), format="parquet").to_table(columns=["status"])
-        vc = pc.value_counts(tab["status"]).to_pylist()
-        counts = {d["values"]: d["counts"] for d in sorted(vc, key=lambda d: d["values"])}
-        n_units = len(list(mdir.glob("*.parquet")))
+def _write_dataset_json(out: Path, conf: BuildConf | Mixture, done: bool, weights: dict | None = None,
+                        execution: ExecConf | None = None) -> dict:
     seed = (conf.parts[0] if isinstance(conf, Mixture) else conf).unit.seed
-    summary = {"schema_version": SCHEMA_VERSION, "dcorr_version": dcorr_version(), "seed": seed,
-               "source_weights": weights or {},
-               "config": conf.to_json(), "complete": done, "units_done": n_units,
-               "pairs_attempted": sum(counts.values()), "pairs_ok": counts.get("ok", 0), "status_counts": counts,
-               "shards": sorted(p.name for p in (out / "shards").glob("*.tar")) if (out / "shards").exists() else []}
-    tmp = out / ".dataset.json.tmp"
-    tmp.write_text(json.dumps(summary, indent=2, sort_keys=True))
-    os.replace(tmp, out / "dataset.json")
+    summary = summary_doc(out, conf.to_json(), seed, weights or {}, done,
+                          execution=asdict(execution) if execution else None)
+    write_json(Layout(out).dataset_json, summary)
     return summary
 
 
-__all__ = ["BuildConf", "BuildError", "Mixture", "main", "plan", "SourceSpec"]
+__all__ = ["BuildConf", "BuildError", "ExecConf", "Mixture", "main", "plan", "SourceSpec"]

@@ -1,41 +1,48 @@
-"""`dcorr show DIR KEY`: the two images side by side with the pair's correspondences.
+"""`dcorr show`: look at pairs.
 
-Without GT: kept matches green, rejected red. With GT (reprojection or epipolar labels): the kept
-matches only, green when truly correct and red when not, as in the papers' figures. If the source
-images are gone, blank canvases of the recorded sizes are used (and the caller is told).
+    dcorr show DIR                      list keys (status, outlier ratios; --sort, --status, --limit)
+    dcorr show DIR KEY --out pair.png   draw one pair
+    dcorr show DIR --worst 10 --out d/  draw the 10 pairs with the highest GT outlier ratio (--best: lowest)
+
+Drawing: both images side by side under a title with the counts (putatives, kept, GT outlier %,
+the kept set's precision / recall). With GT every putative is drawn, true green, false red,
+unlabelled grey; kept matches are drawn thicker (`--kept-only`: the kept set only). Without GT:
+kept green, rejected red. Lines are thin and translucent, the minority colour is drawn last (on
+top), and at most --max-lines are drawn, sampled with the seed. If the source images are gone,
+blank canvases of the recorded sizes are used (and the caller is told).
 """
 from __future__ import annotations
 
-import io
-import json
-import tarfile
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pyarrow.compute as pc
-import pyarrow.dataset as ds
 
-GREEN, RED = (0, 200, 0), (0, 0, 230)  # BGR
+from dcorr.manifests.geometry import primary_inliers
+from dcorr.manifests.reader import Dataset
+
+GREEN, RED, GREY = (0, 200, 0), (0, 0, 230), (150, 150, 150)  # BGR
+HEADER = 44  # px of title strip above the images
+LIST_COLUMNS = ["pair_key", "status", "n_putative", "n_kept", "outlier_ratio_gt", "outlier_ratio_est", "error"]
 
 
-def read_sample(root: Path, key: str) -> dict:
-    d = ds.dataset(str(root / "manifests"), format="parquet")
-    rows = d.to_table(filter=pc.equal(pc.field("pair_key"), key), columns=["pair_key", "shard", "status"]).to_pylist()
-    if not rows:
-        raise KeyError(f"{key}: not in {root}/manifests")
-    if rows[0]["status"] != "ok":
-        raise KeyError(f"{key}: status {rows[0]['status']} (no sample was written)")
-    out = {}
-    with tarfile.open(root / "shards" / rows[0]["shard"]) as tf:
-        for m in tf:
-            name, _, ext = m.name.partition(".")
-            if name != key:
-                continue
-            data = tf.extractfile(m).read()
-            out[ext[:-4] if ext.endswith(".npy") else ext[:-5]] = (
-                np.load(io.BytesIO(data), allow_pickle=False) if ext.endswith(".npy") else json.loads(data))
-    return out
+class ShowError(ValueError):
+    """Bad --out, unknown key, malformed sample: one line."""
+
+
+def list_keys(root: Path, sort: str | None = None, status: str | None = None, limit: int = 50) -> list[dict]:
+    """Manifest rows to print (pair_key, status, counts, outlier ratios), optionally filtered / sorted
+    (descending) by a column."""
+    t = Dataset(root).manifests(LIST_COLUMNS)
+    if status:
+        t = t.filter(pc.equal(t["status"], status))
+    if sort:
+        col = {"outlier_gt": "outlier_ratio_gt", "outlier_est": "outlier_ratio_est"}.get(sort, sort)
+        if col not in t.schema.names:
+            raise ShowError(f"--sort {sort!r}: one of outlier_gt, outlier_est, n_putative, n_kept")
+        t = t.filter(pc.is_valid(t[col])).sort_by([(col, "descending"), ("pair_key", "ascending")])
+    return t.slice(0, limit).to_pylist()
 
 
 def _frame_image(meta: dict, side: int) -> np.ndarray | None:
@@ -43,7 +50,7 @@ def _frame_image(meta: dict, side: int) -> np.ndarray | None:
     f = meta["frames"][side]
     src, kind = meta["source"], meta["source_kind"]
     try:
-        if kind == "images" and f.get("name") and Path(f["name"]).exists():
+        if kind in ("images", "posed") and f.get("name") and Path(f["name"]).exists():
             return cv2.imread(f["name"], cv2.IMREAD_COLOR)
         if kind == "video" and Path(src).exists():
             from dcorr.datagen.sources import video
@@ -53,8 +60,7 @@ def _frame_image(meta: dict, side: int) -> np.ndarray | None:
         if kind == "synthetic":
             from dcorr.datagen.sources import synthetic
 
-            name = src
-            sc = synthetic.SCENES[name]
+            sc = synthetic.scene(src)
             seed = meta.get("seed", 0)
             img, _ = synthetic.render(sc, synthetic.pose(sc, f["index"], seed), seed, f["index"])
             return cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
@@ -64,18 +70,19 @@ def _frame_image(meta: dict, side: int) -> np.ndarray | None:
 
 
 def truth(sample: dict) -> np.ndarray | None:
-    if "gt_reproj" in sample:
-        e = sample["gt_reproj"]
-        return np.where(np.isnan(e), np.nan, (e < 3.0).astype(float))
-    if "gt_err" in sample:
-        return (sample["gt_err"] < 1e-4).astype(float)
-    return None
+    """(N,) float: 1 true, 0 false, NaN unlabelled, under the primary label; None without GT."""
+    inl = primary_inliers(sample)
+    if inl is None:
+        return None
+    out = inl.astype(float)
+    for k in ("gt_reproj", "gt_px"):
+        if k in sample:
+            out[np.isnan(sample[k])] = np.nan
+            break
+    return out
 
 
-def render(root: Path, key: str, out: Path, max_lines: int = 400, seed: int = 0) -> dict:
-    """Draw and write `out`. Returns {'path', 'size', 'images_found', 'n_drawn', 'mode'}."""
-    s = read_sample(Path(root), key)
-    meta, corr, kept = s["meta"], s["corr"], s["kept"]
+def _canvas(meta: dict) -> tuple[np.ndarray, int, bool]:
     imgs, found = [], []
     for side in (0, 1):
         img = _frame_image(meta, side)
@@ -83,27 +90,101 @@ def render(root: Path, key: str, out: Path, max_lines: int = 400, seed: int = 0)
         found.append(img is not None and img.shape[1] == w and img.shape[0] == h)
         imgs.append(img if found[-1] else np.full((h, w, 3), 235, np.uint8))
     H = max(i.shape[0] for i in imgs)
-    canvas = np.full((H, imgs[0].shape[1] + imgs[1].shape[1], 3), 255, np.uint8)
-    canvas[: imgs[0].shape[0], : imgs[0].shape[1]] = imgs[0]
-    canvas[: imgs[1].shape[0], imgs[0].shape[1]:] = imgs[1]
+    canvas = np.full((H + HEADER, imgs[0].shape[1] + imgs[1].shape[1], 3), 255, np.uint8)
+    canvas[HEADER: HEADER + imgs[0].shape[0], : imgs[0].shape[1]] = imgs[0]
+    canvas[HEADER: HEADER + imgs[1].shape[0], imgs[0].shape[1]:] = imgs[1]
+    return canvas, imgs[0].shape[1], all(found)
+
+
+def _classes(s: dict, kept_only: bool) -> tuple[list[tuple[tuple, np.ndarray]], str]:
+    """[(colour, indices)] to draw and the mode ('gt' | 'kept')."""
+    kept = s["kept"]
     ok = truth(s)
-    if ok is not None:  # GT: kept matches, coloured by truth (unlabelled ones not drawn)
-        sel = np.flatnonzero(kept & ~np.isnan(ok))
-        colour = lambda i: GREEN if ok[i] > 0 else RED  # noqa: E731
-        mode = "gt"
+    base = kept if kept_only else np.ones(len(kept), bool)
+    if ok is None:
+        return [(GREEN, np.flatnonzero(kept)), (RED, np.flatnonzero(~kept & base))], "kept"
+    return [(GREEN, np.flatnonzero(base & (ok == 1))), (RED, np.flatnonzero(base & (ok == 0))),
+            (GREY, np.flatnonzero(base & np.isnan(ok)))], "gt"
+
+
+def _draw(canvas, corr, kept, classes, dx: int, max_lines: int, seed: int) -> dict:
+    rng = np.random.default_rng(seed)
+    total = sum(len(i) for _, i in classes)
+    drawn = {}
+    # majority first, minority last (on top); each class blended on its own so it stays visible
+    for colour, idx in sorted(classes, key=lambda c: -len(c[1])):
+        if total > max_lines and len(idx):
+            idx = np.sort(rng.choice(idx, max(1, round(max_lines * len(idx) / total)), replace=False))
+        layer = canvas.copy()
+        for i in idx:
+            x1, y1, x2, y2 = corr[i]
+            p, q = (int(round(x1)), int(round(y1)) + HEADER), (int(round(x2 + dx)), int(round(y2)) + HEADER)
+            cv2.line(layer, p, q, colour, 2 if kept[i] else 1, cv2.LINE_AA)
+        cv2.addWeighted(layer, 0.65, canvas, 0.35, 0, dst=canvas)
+        drawn[colour] = int(len(idx))
+    return drawn
+
+
+def _title(canvas, s: dict, mode: str, key: str) -> dict:
+    n, kept = len(s["corr"]), s["kept"]
+    counts = {"putative": n, "kept": int(kept.sum())}
+    parts = [key, f"{n} putative, {counts['kept']} kept"]
+    ok = truth(s)
+    if ok is not None:
+        lab = ~np.isnan(ok)
+        true = lab & (ok == 1)
+        counts["outlier_gt"] = float(1 - true[lab].mean()) if lab.any() else None
+        counts["kept_precision"] = float(true[kept & lab].mean()) if (kept & lab).any() else None
+        counts["kept_recall"] = float(kept[true].mean()) if true.any() else None
+        fmt = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
+        parts.append(f"GT outliers {fmt(counts['outlier_gt'] and 100 * counts['outlier_gt'])} %, kept P/R "
+                     f"{fmt(counts['kept_precision'])}/{fmt(counts['kept_recall'])}")
+        legend = "green true, red false, grey unlabelled; thick = kept"
     else:
-        sel = np.arange(len(corr))
-        colour = lambda i: GREEN if kept[i] else RED  # noqa: E731
-        mode = "kept"
-    if len(sel) > max_lines:
-        sel = np.sort(np.random.default_rng(seed).choice(sel, max_lines, replace=False))
-    dx = imgs[0].shape[1]
-    for i in sel:
-        x1, y1, x2, y2 = corr[i]
-        cv2.line(canvas, (int(round(x1)), int(round(y1))), (int(round(x2 + dx)), int(round(y2))), colour(i), 1,
-                 cv2.LINE_AA)
+        legend = "green kept, red rejected (no GT)"
+    cv2.putText(canvas, " | ".join(parts), (6, 17), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(canvas, legend, (6, 37), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (60, 60, 60), 1, cv2.LINE_AA)
+    return counts
+
+
+def _check_out(out: Path) -> Path:
     out = Path(out)
+    if not cv2.haveImageWriter(str(out)):
+        raise ShowError(f"--out {out}: OpenCV cannot write that image type (use .png or .jpg)")
+    return out
+
+
+def render(root: Path, key: str, out: Path, max_lines: int = 400, seed: int = 0, kept_only: bool = False) -> dict:
+    """Draw and write `out`. Returns {'path', 'size', 'images_found', 'mode', 'drawn', 'counts'}."""
+    out = _check_out(out)
+    from dcorr.manifests.codec import SampleError
+
+    try:
+        s = Dataset(Path(root)).sample(key)
+    except SampleError as e:
+        raise ShowError(f"{key}: malformed sample ({e})") from None
+    canvas, dx, found = _canvas(s["meta"])
+    classes, mode = _classes(s, kept_only)
+    drawn = _draw(canvas, s["corr"], s["kept"], classes, dx, max_lines, seed)
+    counts = _title(canvas, s, mode, key)
     out.parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(out), canvas)
-    return {"path": str(out), "size": [canvas.shape[1], canvas.shape[0]], "images_found": all(found),
-            "n_drawn": int(len(sel)), "mode": mode}
+    if not cv2.imwrite(str(out), canvas):
+        raise ShowError(f"--out {out}: could not write the image")
+    names = {GREEN: "green", RED: "red", GREY: "grey"}
+    return {"path": str(out), "size": [canvas.shape[1], canvas.shape[0]], "images_found": found, "mode": mode,
+            "drawn": {names[c]: v for c, v in drawn.items()}, "n_drawn": sum(drawn.values()), "counts": counts}
+
+
+def render_extremes(root: Path, n: int, worst: bool, folder: Path, **kw) -> list[dict]:
+    """The n ok pairs with the highest (worst) / lowest (best) GT outlier ratio, drawn into `folder`."""
+    t = Dataset(root).manifests(["pair_key", "status", "outlier_ratio_gt"])
+    t = t.filter(pc.and_(pc.equal(t["status"], "ok"), pc.is_valid(t["outlier_ratio_gt"])))
+    if len(t) == 0:
+        raise ShowError(f"{root}: no ok pair with GT outlier ratios (--worst / --best need ground truth)")
+    t = t.sort_by([("outlier_ratio_gt", "descending" if worst else "ascending"), ("pair_key", "ascending")])
+    folder = Path(folder)
+    return [render(root, k, folder / f"{rank:02d}-{k}.png", **kw)
+            for rank, k in enumerate(t["pair_key"].to_pylist()[:n], start=1)]
+
+
+__all__ = ["render", "render_extremes", "list_keys", "truth", "ShowError"]

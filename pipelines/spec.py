@@ -1,8 +1,9 @@
 """Build options → BuildConf, shared by the CLI flags and `--spec FILE.toml` (so the two are equivalent).
 
 A spec file describes a DiverseCorr-style mixture: defaults in `[build]`, one `[[source]]` table per
-part, each with its own `path` (a string or a list), `domain`, `weight` and any build option under its
-flag name with `_` for `-`:
+part, each with its own `path` (a string or a non-empty list), `domain`, `weight` and any build
+option under its flag name with `_` for `-` (the keys and types of `options.collect(BuildConf)`;
+execution options such as workers or device are given on the command line):
 
     [build]
     matcher = "sift-nn"
@@ -22,53 +23,57 @@ flag name with `_` for `-`:
     max_pairs = 200
     weight = 2.0
 
-Relative paths are taken from the spec file's folder.
+Relative paths are taken from the spec file's folder. Every value is checked against the option's
+type and range; a wrong one is one line naming the file, the table and the key.
 """
 from __future__ import annotations
 
 import tomllib
 from pathlib import Path
 
-from dcorr.datagen.filters import FilterConf
-from dcorr.datagen.matchers import MatcherConf
-from dcorr.datagen.pairs import PairConf
-from dcorr.datagen.worker import UnitConf
+from dcorr.manifests.reader import local_path
 
-from .build import BuildConf, BuildError, Mixture
+from .build import BuildConf, BuildError, ExecConf, Mixture
+from .options import OptionError, check, collect, make
 
-# option → default (the CLI flags' defaults; `dcorr build --help` documents each)
-OPTIONS: dict[str, object] = {
-    "matcher": "sift-nn", "device": "auto", "weights": None, "max_side": None, "batch": 8,
-    "filter": "ransac", "checkpoint": None, "pruner_th": 1e-4, "seed": 0, "pairs": "sequential",
-    "stride": None, "gaps": None, "max_pairs": None, "resize": None, "num_corr": 2000, "ransac_px": 1.0,
-    "min_motion": 2.0, "min_matches": 30, "unit_pairs": 128, "shard_maxcount": 1000, "shard_maxsize": 512e6,
-    "domain": "", "sfm": False, "min_covisible": 50, "weight": 1.0,
-}
+OPTIONS = {o.key: o for o in collect(BuildConf) if o.spec}  # key → Option (type, range, default, help)
+EXECUTION = {o.key for o in collect(ExecConf)}
+SCHEMES = ("synthetic:", "colmap:")  # source schemes dcorr itself handles (never shell / network)
 
 
-def make_conf(sources, **opts) -> BuildConf:
+def make_conf(sources, where: str = "", **opts) -> BuildConf:
+    """Flat option values (CLI or spec keys) → a checked BuildConf."""
     unknown = set(opts) - set(OPTIONS)
     if unknown:
-        raise BuildError(f"unknown build option(s): {', '.join(sorted(unknown))}; known: {', '.join(OPTIONS)}")
-    o = {**OPTIONS, **opts}
-    gaps = o["gaps"]
-    if isinstance(gaps, str):
-        try:
-            gaps = tuple(int(x) for x in gaps.split(",")) if gaps else None
-        except ValueError:
-            raise BuildError(f"gaps: expected comma-separated integers, got {gaps!r}") from None
-    elif gaps is not None:
-        gaps = tuple(int(x) for x in gaps)
-    res = lambda p: str(Path(p).resolve()) if p else None  # noqa: E731 - absolute: workers may run elsewhere
-    mconf = MatcherConf(name=o["matcher"], num_corr=o["num_corr"], device=o["device"], max_side=o["max_side"],
-                        batch=o["batch"], weights=res(o["weights"]))
-    fconf = FilterConf(name=o["filter"], threshold_px=o["ransac_px"], checkpoint=res(o["checkpoint"]),
-                       pruner_th=o["pruner_th"])
-    uconf = UnitConf(mconf, fconf, resize=o["resize"], min_motion_px=o["min_motion"], min_matches=o["min_matches"],
-                     seed=o["seed"], shard_maxcount=o["shard_maxcount"], shard_maxsize=o["shard_maxsize"])
-    pconf = PairConf(o["pairs"], o["stride"], gaps, o["max_pairs"], o["min_covisible"])
-    return BuildConf(tuple(str(s) for s in sources), uconf, pconf, o["unit_pairs"], o["domain"], sfm=o["sfm"],
-                     weight=float(o["weight"]))
+        k = sorted(unknown)[0]
+        hint = " (an execution option: give it on the command line)" if k in EXECUTION else \
+            f"; known: {', '.join(OPTIONS)}"
+        raise BuildError(f"{where}unknown build option {k!r}{hint}")
+    try:
+        values = {k: check(OPTIONS[k], v, where) for k, v in opts.items()}
+    except OptionError as e:
+        raise BuildError(str(e)) from None
+    for k in ("weights", "checkpoint"):  # absolute: workers may run elsewhere
+        if values.get(k):
+            values[k] = str(Path(local_path(values[k], where.rstrip(": ") or "option", k)).resolve())
+    return make(BuildConf, values, sources=tuple(str(s) for s in sources))
+
+
+def _paths(src: dict, k: int, path: Path) -> list[str]:
+    where = f"{path}: [[source]] #{k + 1}"
+    if "path" not in src:
+        raise BuildError(f"{where} has no path")
+    paths = src.pop("path")
+    paths = [paths] if isinstance(paths, str) else paths
+    if not isinstance(paths, list) or not paths or not all(isinstance(p, str) and p for p in paths):
+        raise BuildError(f"{where}: path must be a string or a non-empty list of strings")
+    out = []
+    for p in paths:
+        if not p.startswith(SCHEMES):
+            local_path(p, where, "path")
+            p = str(path.parent / p)
+        out.append(p)
+    return out
 
 
 def load_spec(path: Path, **overrides) -> Mixture:
@@ -76,18 +81,21 @@ def load_spec(path: Path, **overrides) -> Mixture:
     path = Path(path)
     try:
         doc = tomllib.loads(path.read_text())
-    except (OSError, tomllib.TOMLDecodeError) as e:
-        raise BuildError(f"{path}: {e}") from None
-    base = doc.get("build", {})
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
+        raise BuildError(f"{path}: not a readable TOML file ({e})") from None
+    base, sources = doc.get("build", {}), doc.get("source", [])
+    if not isinstance(base, dict):
+        raise BuildError(f"{path}: [build] must be a table")
+    if not isinstance(sources, list) or not all(isinstance(s, dict) for s in sources):
+        raise BuildError(f"{path}: [[source]] must be tables")
+    extra = sorted(set(doc) - {"build", "source"})
+    if extra:
+        raise BuildError(f"{path}: unknown table {extra[0]!r} (only [build] and [[source]])")
     parts = []
-    for k, src in enumerate(doc.get("source", [])):
+    for k, src in enumerate(sources):
         src = dict(src)
-        if "path" not in src:
-            raise BuildError(f"{path}: [[source]] #{k + 1} has no path")
-        paths = src.pop("path")
-        paths = [paths] if isinstance(paths, str) else list(paths)
-        paths = [p if ":" in p.split("/")[0] else str((path.parent / p)) for p in paths]  # synthetic:NAME, colmap:…
-        parts.append(make_conf(paths, **{**base, **src, **overrides}))
+        paths = _paths(src, k, path)
+        parts.append(make_conf(paths, f"{path}: [[source]] #{k + 1}: ", **{**base, **src, **overrides}))
     if not parts:
         raise BuildError(f"{path}: no [[source]] tables")
     return Mixture(tuple(parts))

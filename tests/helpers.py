@@ -65,18 +65,20 @@ def synthetic_correspondences(rng, n: int, inlier_ratio: float, max_deg: float =
 
 
 def read_samples(root: Path) -> dict[str, dict]:
-    """Every sample of a dataset's shards, decoded with plain tarfile + numpy (independent of dcorr's
-    loader): key → {member name without extension: array or dict}."""
-    import io
-    import json
-    import tarfile
+    """Every sample of a dataset's shards through dcorr's one decoder (manifests.codec, which
+    tests/test_codec.py checks against plain tarfile + numpy): key → {member: array or dict}."""
+    from dcorr.manifests.codec import decode_sample
+    from dcorr.manifests.reader import Dataset, read_tar
 
     out: dict[str, dict] = {}
-    for tar in sorted((Path(root) / "shards").glob("*.tar")):
-        with tarfile.open(tar) as tf:
-            for m in tf:
-                key, _, ext = m.name.partition(".")
-                data = tf.extractfile(m).read()
-                out.setdefault(key, {})[ext.rsplit(".", 1)[0]] = (
-                    np.load(io.BytesIO(data), allow_pickle=False) if ext.endswith("npy") else json.loads(data))
+    for tar in Dataset(root).shards():
+        for raw in read_tar(tar):
+            s = decode_sample(raw)
+            out[s["__key__"]] = {k: v for k, v in s.items() if not k.startswith("__")}
     return out
+
+
+def manifest(root: Path) -> list[dict]:
+    from dcorr.manifests.reader import Dataset
+
+    return Dataset(root).manifests().to_pylist()

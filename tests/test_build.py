@@ -2,7 +2,6 @@
 homographies, so the true inlier set of every pair is known."""
 from __future__ import annotations
 
-import io
 import json
 import os
 import signal
@@ -12,29 +11,9 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pyarrow.dataset as ds
 import pytest
-import webdataset as wds
 
-from helpers import dcorr, plane_homography
-
-
-def manifest(root: Path) -> list[dict]:
-    return ds.dataset(str(root / "manifests"), format="parquet").to_table().to_pylist()
-
-
-def read_samples(root: Path) -> dict[str, dict]:
-    """Plain webdataset, no dcorr code: decode .npy / .json without pickle."""
-    urls = sorted(str(p) for p in (root / "shards").glob("*.tar"))
-    out = {}
-    for s in wds.WebDataset(urls, shardshuffle=False):
-        out[s["__key__"]] = {
-            "corr": np.load(io.BytesIO(s["corr.npy"]), allow_pickle=False),
-            "kept": np.load(io.BytesIO(s["kept.npy"]), allow_pickle=False),
-            "score": np.load(io.BytesIO(s["score.npy"]), allow_pickle=False),
-            "meta": json.loads(s["meta.json"]),
-        }
-    return out
+from helpers import dcorr, manifest, plane_homography, read_samples
 
 
 def transfer_error(corr: np.ndarray, H: np.ndarray) -> np.ndarray:
@@ -87,7 +66,7 @@ def test_sample_contract(built):
 
 
 def test_verify_and_dataset_json(built):
-    assert dcorr("verify", str(built)).stdout.strip().endswith("ok")
+    assert dcorr("verify", str(built)).stdout.startswith("ok: 1 units, 1 shards, 8 samples")
     meta = json.loads((built / "dataset.json").read_text())
     assert meta["complete"] and meta["seed"] == 0 and meta["pairs_ok"] == 8
     assert meta["config"]["unit"]["matcher"]["name"] == "sift-nn" and meta["dcorr_version"]
@@ -215,7 +194,7 @@ def test_bad_inputs_are_recorded_not_fatal(plane_video, tmp_path):
 @pytest.mark.parametrize("args,needle", [
     (["--source", "/nonexistent/video.mp4"], "no such file"),
     (["--source", "synthetic:plane", "--matcher", "nope"], "unknown matcher"),
-    (["--source", "synthetic:plane", "--filter", "nope"], "unknown filter"),
+    (["--source", "synthetic:plane", "--filter", "nope"], "not one of none, ransac, pruner"),
     (["--source", "synthetic:nope"], "unknown synthetic scene"),
 ])
 def test_user_errors_are_one_clear_line(tmp_path, args, needle):

@@ -200,7 +200,7 @@ def test_bad_geometry_gives_no_label_never_a_wrong_one(tmp_path):
     dcorr("build", "--source", str(tmp_path / "bad.json"), "--source", f"colmap:{tmp_path / 'empty_model'}",
           "--out", str(out2), "--quiet")
     st = [(x["source"], x["status"], x["error"]) for x in rows(out2)]
-    assert len(st) == 2 and all(s == "decode_error" for _, s, _ in st)
+    assert len(st) == 2 and all(s == "error" for _, s, _ in st)  # a malformed source file: one sentence each
     assert any("bad pair" in e for *_, e in st) and any("COLMAP" in e for *_, e in st)
 
 
@@ -227,7 +227,7 @@ def test_hdf5_dump_round_trips_to_shards(tmp_path):
     dcorr("import", "hdf5", str(path), "--out", str(out))
     from dcorr.model.data import LoaderConf, make_pipeline
 
-    got = list(make_pipeline(LoaderConf(shards=(str(out),), mode="eval", n=0, batch=1, resampled=False, shuffle=0)))
+    got = list(make_pipeline(LoaderConf(shards=(str(out),), mode="eval", num_corr=0, batch=1, resampled=False, shuffle=0)))
     assert len(got) == 3
     for b in got:
         k = int(b["key"][0].rsplit("-", 1)[1])

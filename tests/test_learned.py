@@ -12,7 +12,7 @@ import pytest
 
 from dcorr.datagen import weights as W
 from dcorr.datagen.frames import make_frame
-from dcorr.datagen.matchers import LEARNED, MatcherConf, make_matcher, resolve
+from dcorr.datagen.matchers import LEARNED, MatcherConf, Runtime, make_matcher, resolve
 from dcorr.datagen.sources import synthetic
 from helpers import dcorr
 
@@ -102,8 +102,8 @@ def test_loftr_plumbing_with_random_weights(frames):
     """RANDOM weights: tests shapes, batching and coordinate plumbing only, not match quality."""
     from dcorr.datagen.matchers.learned import LoFTRMatcher
 
-    m = LoFTRMatcher(MatcherConf(name="loftr-outdoor", device="cpu", max_side=320, num_corr=300), "loftr-outdoor",
-                     random_weights=True)
+    m = LoFTRMatcher(MatcherConf(name="loftr-outdoor", max_side=320, num_corr=300), Runtime(device="cpu"),
+                     "loftr-outdoor", random_weights=True)
     fa, fb = (m.features(f) for f in frames)
     assert fa["size"] == (320, 240) and fa["maps"]["coarse"].shape[-2:] == (30, 40)
     single, back = m.match(fa, fb), m.match(fb, fa)
@@ -135,7 +135,7 @@ def test_xfeat_has_far_fewer_true_outliers_than_sift_nn(tmp_path):
 
 @needs["xfeat-lighterglue"]
 def test_xfeat_features_reused_and_batch_equals_single(frames):
-    m = make_matcher(MatcherConf(name="xfeat-lighterglue", device="cpu"))
+    m = make_matcher(MatcherConf(name="xfeat-lighterglue"), Runtime(device="cpu"))
     fa, fb = (m.features(f) for f in frames)
     assert m.features(frames[0]).kpts.shape == fa.kpts.shape  # deterministic per frame
     one, back = m.match(fa, fb), m.match(fb, fa)

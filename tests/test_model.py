@@ -109,14 +109,44 @@ def test_classification_loss_equals_direct_formula():
     assert got2.item() == pytest.approx(ref2.item(), rel=1e-6)
 
 
-def test_essential_loss_is_zero_at_gt_and_clamped():
+def ref_eq15(x, E_hat, E_gt, clamp=0.1):
+    """Eq. 15 in float64, one virtual correspondence at a time: (p′ᵀ Ê p)² over the GT's
+    ‖Ep‖²₍₁,₂₎ + ‖Eᵀp′‖²₍₁,₂₎, clamped, averaged."""
+    E_hat = E_hat / np.linalg.norm(E_hat)
+    E_gt = E_gt / np.linalg.norm(E_gt)
+    vals = []
+    for x1, y1, x2, y2 in x:
+        p, q = np.array([x1, y1, 1.0]), np.array([x2, y2, 1.0])
+        Ep, Etq = E_gt @ p, E_gt.T @ q
+        vals.append(min((q @ E_hat @ p) ** 2 / (Ep[0] ** 2 + Ep[1] ** 2 + Etq[0] ** 2 + Etq[1] ** 2), clamp))
+    return float(np.mean(vals))
+
+
+def test_essential_loss_is_eq15_against_float64_reference():
     rng = np.random.default_rng(5)
     corr, inl, R, t = synthetic_correspondences(rng, 400, 1.0)
-    E = torch.from_numpy(skew(t) @ R)[None]
-    virt = torch.from_numpy(corr)[None]
-    assert essential_loss(E, virt).item() < 1e-20
-    wrong = torch.from_numpy(skew(np.array([1.0, 0, 0])) @ np.eye(3))[None]
-    assert 0 < essential_loss(wrong, virt).item() <= 0.1
+    E = skew(t) @ R
+    E /= np.linalg.norm(E)
+    x = torch.from_numpy(corr)[None]
+    assert essential_loss(torch.from_numpy(E)[None], x, torch.from_numpy(E)[None]).item() < 1e-12  # zero at the GT
+    for k in range(3):  # estimates near and far from the GT: unclamped and clamped values
+        E_hat = E + rng.normal(0, [0.01, 0.1, 1.0][k], (3, 3))
+        E_hat /= np.linalg.norm(E_hat)
+        got = essential_loss(torch.from_numpy(E_hat)[None].float(), x.float(), torch.from_numpy(E)[None].float()).item()
+        assert got == pytest.approx(ref_eq15(corr, E_hat, E), rel=1e-4, abs=1e-9)
+    # the symmetric epipolar distance (the earlier loss) is a different number
+    E_hat = E + rng.normal(0, 0.05, (3, 3))
+    sym = float(np.mean(np.minimum(ref_sym_epipolar(corr, E_hat / np.linalg.norm(E_hat)), 0.1)))
+    assert abs(sym - ref_eq15(corr, E_hat, E)) > 1e-3 * sym
+
+
+def test_beta_switches_on_at_four_percent_of_the_run():
+    from dcorr.model.losses import beta_schedule, ess_start
+
+    assert ess_start(500_000) == 20_000  # the paper: 20 k of 500 k iterations
+    start = ess_start(1000)
+    assert start == 40 and beta_schedule(39, start) == 0.0 and beta_schedule(40, start) == 0.5
+    assert ess_start(25) == 1  # even a tiny run trains the weight head
 
 
 def test_knn_chunked_equals_brute_force():
@@ -140,11 +170,84 @@ def test_low_rank_gcn_equals_dense_graph():
     torch.testing.assert_close(gcn(x, logit), dense, rtol=1e-5, atol=1e-5)
 
 
-@pytest.mark.parametrize("name,target,tol", [("corrformer-small", 2.51e6, 0.05), ("corrformer-base", 4.10e6, 0.05),
-                                             ("clnet", 1_267_334, 0.01)])
-def test_parameter_budgets(name, target, tol):
-    n = sum(p.numel() for p in Pruner(PrunerConf(encoder=name)).parameters())
-    assert abs(n - target) / target < tol, f"{name}: {n:,} vs {target:,.0f}"
+@pytest.mark.parametrize("name,interaction,count", [
+    ("corrformer-small", "shared", 1_279_645),  # Eq. 9 as written (paper: 2.51 M; encoders.py says why)
+    ("corrformer-base", "shared", 2_072_733),  # (paper: 4.10 M)
+    ("corrformer-small", "cross", 2_475_165),  # row (d) + local residual blocks: the earlier model
+    ("corrformer-base", "cross", 4_061_341),
+    ("clnet", "shared", 1_267_334),  # CLNet's published count exactly
+])
+def test_parameter_counts(name, interaction, count):
+    assert sum(p.numel() for p in Pruner(PrunerConf(encoder=name, interaction=interaction)).parameters()) == count
+
+
+class _Eq9Reference(torch.nn.Module):
+    """Eq. 9 written out from the blocks: F = LTR(Proj C) + LTR(DGCNN(Proj C)), one LTR for both."""
+
+    def __init__(self, enc):
+        super().__init__()
+        self.enc = enc
+
+    def forward(self, x):
+        from dcorr.model.blocks import from_tokens, to_tokens
+
+        g = to_tokens(x)
+        h = to_tokens(self.enc.aconv(self.enc.gattn(x)))
+        for blk in self.enc.self_blocks:
+            g = blk(g)
+        for blk in self.enc.self_blocks:
+            h = blk(h)
+        return from_tokens(g + h)
+
+
+def test_corrformer_eq9_forward_equals_a_hand_written_reference():
+    from dcorr.model.encoders import CorrFormer
+
+    torch.manual_seed(0)
+    enc = CorrFormer(16, 9, layers=2).eval()
+    assert not hasattr(enc, "cross_blocks") and not hasattr(enc, "local")  # no cross block, no extra local blocks
+    x = torch.randn(2, 16, 64, 1)
+    with torch.no_grad():
+        torch.testing.assert_close(enc(x)[0], _Eq9Reference(enc)(x), rtol=1e-5, atol=1e-5)
+
+
+class _EarlierCorrFormer(torch.nn.Module):
+    """dcorr's encoder before Eq. 9 (self + cross block per layer, 6 local residual blocks), verbatim."""
+
+    def __init__(self, channels=16, k=9, layers=2, heads=4):
+        super().__init__()
+        from dcorr.model.blocks import AnnularConv, FlowBlock, GraphAttention, ResBlock
+
+        self.k = k
+        self.gattn = GraphAttention(channels, k)
+        self.aconv = AnnularConv(channels, channels, k)
+        self.local = torch.nn.Sequential(*[ResBlock(channels) for _ in range(6)])
+        self.self_blocks = torch.nn.ModuleList(FlowBlock(channels, heads) for _ in range(layers))
+        self.cross_blocks = torch.nn.ModuleList(FlowBlock(channels, heads) for _ in range(layers))
+
+    def forward(self, x):
+        from dcorr.model.blocks import from_tokens, to_tokens
+
+        loc = self.local(self.aconv(self.gattn(x)))
+        g, h = to_tokens(x), to_tokens(loc)
+        for sa, ca in zip(self.self_blocks, self.cross_blocks):
+            g, h = sa(g), sa(h)
+            g, h = ca(g, h), ca(h, g)
+        return from_tokens(g + h)
+
+
+def test_interaction_cross_reproduces_the_earlier_model():
+    from dcorr.model.encoders import CorrFormer
+
+    torch.manual_seed(3)
+    new = CorrFormer(16, 9, layers=2, interaction="cross").eval()
+    torch.manual_seed(3)
+    old = _EarlierCorrFormer(16, 9, 2).eval()
+    assert new.state_dict().keys() == old.state_dict().keys()
+    assert all(torch.equal(a, b) for a, b in zip(new.state_dict().values(), old.state_dict().values()))
+    x = torch.randn(2, 16, 64, 1)
+    with torch.no_grad():
+        torch.testing.assert_close(new(x)[0], old(x))
 
 
 def test_flow_block_parameter_count():
@@ -181,7 +284,8 @@ def test_bf16_autocast_gradients_are_finite_on_cpu():
     model = Pruner(PrunerConf(channels=32))
     with torch.autocast("cpu", dtype=torch.bfloat16):
         out = model(x)
-        loss = classification_loss(out["logits"], out["indices"], d) + essential_loss(out["e_hat"], x)
+        E = torch.from_numpy(skew(t) @ R).float()[None].repeat(2, 1, 1)
+        loss = classification_loss(out["logits"], out["indices"], d) + essential_loss(out["e_hat"], x, E)
     loss.backward()
     grads = [p.grad for p in model.parameters() if p.grad is not None]
     assert grads and all(torch.isfinite(g).all() for g in grads)
@@ -217,13 +321,18 @@ def test_tiny_pruner_overfits_a_fixed_batch():
     x = torch.from_numpy(np.stack([p[0] for p in pairs])).float()
     d = torch.from_numpy(np.stack([ref_sym_epipolar(p[0], skew(p[3]) @ p[2]) for p in pairs])).float()
     label = d < 1e-4
+    from dcorr.model.transforms import virtual_correspondences
+
+    E_np = [skew(p[3]) @ p[2] for p in pairs]
+    E_gt = torch.from_numpy(np.stack(E_np)).float()
+    virt = torch.from_numpy(np.stack([virtual_correspondences(E / np.linalg.norm(E)) for E in E_np]))  # on the GT
     model = Pruner(PrunerConf(channels=32))
     opt = torch.optim.Adam(model.parameters(), lr=3e-3)
     for step in range(200):
         out = model(x)
         loss = classification_loss(out["logits"], out["indices"], d)
         if step >= 60:
-            loss = loss + 0.5 * essential_loss(out["e_hat"], x * label[..., None])
+            loss = loss + 0.5 * essential_loss(out["e_hat"], virt, E_gt)
         opt.zero_grad()
         loss.backward()
         opt.step()

@@ -10,7 +10,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from dcorr.manifests.schema import table
+from dcorr.manifests.codec import table
 from dcorr.manifests.stats import STATS_KEYS, compute, load
 from helpers import dcorr
 
@@ -72,32 +72,67 @@ def test_stats_cli_json_and_plot(manifest_dir, tmp_path):
     assert img is not None and img.shape[0] > 200 and img.std() > 5
     assert "overall" in dcorr("stats", str(root)).stdout
     bad = dcorr("stats", str(tmp_path / "nope"), check=False)
-    assert bad.returncode == 2 and "not a dcorr dataset" in bad.stderr
+    assert bad.returncode == 2 and "no such folder" in bad.stderr
 
 
-def test_show_colours_truth_and_falls_back_to_canvas(plane_video, tmp_path):
-    ds = tmp_path / "ds"
-    dcorr("build", "--source", "synthetic:small", "--out", str(ds), "--quiet", "--max-pairs", "2")
-    import pyarrow.dataset as pads
+def _dominant(img: np.ndarray) -> tuple[int, int]:
+    """(red-dominant, green-dominant) pixel counts below the title strip (BGR)."""
+    b, g, r = (img[44:, :, k].astype(int) for k in range(3))
+    return int(((r > g + 60) & (r > b + 60)).sum()), int(((g > r + 60) & (g > b + 60)).sum())
 
-    key = next(r["pair_key"] for r in pads.dataset(str(ds / "manifests")).to_table().to_pylist() if r["status"] == "ok")
-    out = tmp_path / "gt.png"
-    p = dcorr("show", str(ds), key, "--out", str(out))
-    img = cv2.imread(str(out))
-    assert img.shape == (240, 640, 3) and "true/false" in p.stdout
-    green = np.all(img == (0, 200, 0), -1).sum()
-    red = np.all(img == (0, 0, 230), -1).sum()
-    assert green > 10 * red > 0  # RANSAC-kept SIFT matches are mostly, not all, correct
+
+@pytest.fixture(scope="module")
+def small_ds(tmp_path_factory) -> Path:
+    ds = tmp_path_factory.mktemp("show") / "ds"
+    dcorr("build", "--source", "synthetic:small", "--out", str(ds), "--quiet", "--max-pairs", "3", "--workers", "1")
+    return ds
+
+
+def test_show_draws_every_putative_by_truth(small_ds, tmp_path):
+    """Regression: only the kept set was drawn, so a 70 %-outlier pair looked almost all green."""
+    from helpers import manifest, read_samples
+
+    row = max((r for r in manifest(small_ds) if r["status"] == "ok"), key=lambda r: r["outlier_ratio_gt"])
+    s = read_samples(small_ds)[row["pair_key"]]
+    e = s["gt_reproj"]
+    true, false, unl = int(np.sum(e < 3)), int(np.sum(e >= 3)), int(np.isnan(e).sum())  # NaN compares False
+    p = dcorr("show", str(small_ds), row["pair_key"], "--out", str(tmp_path / "all.png"), "--max-lines", "100000")
+    assert f"{len(e)} putative, {int(s['kept'].sum())} kept" in p.stdout and f"drawn {true + false + unl}" in p.stdout
+    assert row["outlier_ratio_gt"] > 0.5 and false > true
+    img = cv2.imread(str(tmp_path / "all.png"))
+    assert img.shape == (240 + 44, 640, 3)
+    red, green = _dominant(img)
+    assert red > green  # most putatives are false, and the picture says so
+    dcorr("show", str(small_ds), row["pair_key"], "--out", str(tmp_path / "kept.png"), "--kept-only")
+    red_k, green_k = _dominant(cv2.imread(str(tmp_path / "kept.png")))
+    assert green_k > red_k  # the kept set is mostly true (the old view, still there with --kept-only)
+
+
+def test_show_lists_sorts_and_draws_extremes(small_ds, tmp_path):
+    from helpers import manifest
+
+    rows = sorted((r for r in manifest(small_ds) if r["status"] == "ok"), key=lambda r: -r["outlier_ratio_gt"])
+    listed = dcorr("show", str(small_ds), "--sort", "outlier_gt").stdout.splitlines()[1:-1]
+    assert [ln.split()[0] for ln in listed] == [r["pair_key"] for r in rows]
+    dcorr("show", str(small_ds), "--worst", "2", "--out", str(tmp_path / "worst"))
+    assert sorted(p.name for p in (tmp_path / "worst").iterdir()) == [f"0{k + 1}-{rows[k]['pair_key']}.png" for k in (0, 1)]
+    bad = dcorr("show", str(small_ds), rows[0]["pair_key"], "--out", str(tmp_path / "x.notanimage"), check=False)
+    assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "cannot write that image type" in bad.stderr
+
+
+def test_show_falls_back_to_blank_canvases(plane_video, tmp_path):
+    from helpers import manifest
 
     vid = tmp_path / "v.mp4"
     shutil.copy(plane_video, vid)
     ds2 = tmp_path / "ds2"
     dcorr("build", "--source", str(vid), "--out", str(ds2), "--quiet", "--max-pairs", "1")
-    key2 = pads.dataset(str(ds2 / "manifests")).to_table().to_pylist()[0]["pair_key"]
+    key2 = manifest(ds2)[0]["pair_key"]
     vid.unlink()
     p = dcorr("show", str(ds2), key2, "--out", str(tmp_path / "blank.png"))
     img = cv2.imread(str(tmp_path / "blank.png"))
-    assert img.shape == (480, 1280, 3) and "blank canvases" in p.stdout
-    assert np.all(img == (0, 200, 0), -1).sum() > 0 and np.all(img == (0, 0, 230), -1).sum() > 0
-    assert np.all(img == (235, 235, 235), -1).mean() > 0.3
+    assert img.shape == (480 + 44, 1280, 3) and "blank canvases" in p.stdout
+    red, green = _dominant(img)
+    assert red > 0 and green > 0  # no GT: kept green, rejected red
+    assert np.all(img[44:] == (235, 235, 235), -1).mean() > 0.3
     assert dcorr("show", str(ds2), "nokey", check=False).returncode == 2

@@ -37,17 +37,19 @@ def losses(run: Path) -> list[dict]:
 
 
 def test_loader_batches_are_normalised_with_labels(shards):
-    pipe = make_pipeline(LoaderConf(shards=(str(shards["train"]),), mode="finetune", n=512, batch=4, seed=0))
+    pipe = make_pipeline(LoaderConf(shards=(str(shards["train"]),), mode="finetune", num_corr=512, batch=4, seed=0))
     b = next(iter(pipe))
     assert b["corr"].shape == (4, 512, 4) and b["gt_err"].shape == (4, 512) and b["virt"].shape == (4, 400, 4)
     assert b["corr"].abs().max() < 2.0  # K⁻¹-normalised, not pixels
     # the virtual correspondences lie exactly on the GT geometry
-    from dcorr.model.data import skew, sym_epi_np
+    from dcorr.manifests.geometry import skew
+    from dcorr.model.transforms import sym_epi_rows
 
     E = skew(b["t"][0].double().numpy()) @ b["R"][0].double().numpy()
-    assert sym_epi_np(b["virt"][0].double().numpy(), E / np.linalg.norm(E)).max() < 1e-10
+    assert sym_epi_rows(b["virt"][0].double().numpy(), E / np.linalg.norm(E)).max() < 1e-10
+    np.testing.assert_allclose(b["E"][0].double().numpy(), E / np.linalg.norm(b["t"][0].double().numpy()), atol=1e-6)
     # labels agree with the putative coordinates under the GT pose
-    d = sym_epi_np(b["corr"][0].double().numpy(), E / np.linalg.norm(b["t"][0].double().numpy()))
+    d = sym_epi_rows(b["corr"][0].double().numpy(), E / np.linalg.norm(b["t"][0].double().numpy()))
     np.testing.assert_allclose(d, b["gt_err"][0].double().numpy(), rtol=1e-3, atol=1e-7)
 
 
@@ -71,7 +73,7 @@ def finetuned(shards, tmp_path_factory) -> Path:
     dcorr("pretrain", "--shards", str(shards["train"]), "--out", str(pre), "--steps", "40", "--batch", "8",
           "--num-kept", "128", "--channels", "32", "--warmup", "5", "--quiet")
     common = ["--shards", str(shards["train"]), "--channels", "32", "--batch", "8", "--num-corr", "512",
-              "--ess-start", "60", "--lr", "3e-3", "--quiet"]
+              "--lr", "3e-3", "--quiet"]
     dcorr("finetune", *common, "--out", str(root / "ft"), "--init", str(pre / "last.ckpt"), "--steps", "150")
     dcorr("finetune", *common, "--out", str(root / "raw"), "--steps", "1")  # ~untrained reference
     return root
@@ -96,7 +98,7 @@ def test_finetune_from_pretrained_beats_untrained_and_eval_json(shards, finetune
 
 def test_resume_is_exact(shards, tmp_path):
     base = dict(kind="pretrain", mae=CorrMAEConf(channels=16), steps=12, lr=1e-3, warmup=2, save_every=100,
-                loader=LoaderConf(shards=(str(shards["train"]),), mode="pretrain", n=64, batch=4, epoch_batches=5))
+                loader=LoaderConf(shards=(str(shards["train"]),), mode="pretrain", num_kept=64, batch=4, epoch_batches=5))
     train(TrainConf(out=str(tmp_path / "cont"), **base), quiet=True)
     train(TrainConf(out=str(tmp_path / "cut"), max_steps_this_run=7, **base), quiet=True)  # "interrupted" at 7
     assert load_checkpoint(tmp_path / "cut" / "last.ckpt")["step"] == 7
@@ -114,7 +116,7 @@ def test_tensorboard_scalars_when_installed(shards, tmp_path):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     conf = TrainConf(kind="pretrain", out=str(tmp_path / "run"), mae=CorrMAEConf(channels=16), steps=4, warmup=1,
-                     loader=LoaderConf(shards=(str(shards["train"]),), mode="pretrain", n=64, batch=4, epoch_batches=5))
+                     loader=LoaderConf(shards=(str(shards["train"]),), mode="pretrain", num_kept=64, batch=4, epoch_batches=5))
     train(conf, quiet=True)
     ea = EventAccumulator(str(tmp_path / "run" / "tb"))
     ea.Reload()
@@ -152,9 +154,12 @@ def test_corrupt_shard_is_skipped_and_counted_or_fatal_when_strict(shards, tmp_p
         shutil.copy(p, bad / p.name)
     data = src[2].read_bytes()
     (bad / "zz-truncated.tar").write_bytes(data[: len(data) // 2 + 100])
-    from dcorr.manifests.verify import shard_keys
+    from dcorr.manifests.reader import read_tar
 
-    conf = LoaderConf(shards=(str(bad / "*.tar"),), mode="pretrain", n=32, batch=1, resampled=False, shuffle=0,
+    def shard_keys(p):
+        return [r["__key__"] for r in read_tar(p)]
+
+    conf = LoaderConf(shards=(str(bad / "*.tar"),), mode="pretrain", num_kept=32, batch=1, resampled=False, shuffle=0,
                       min_kept=0)
     pipe = make_pipeline(conf)
     with pytest.warns(UserWarning, match="skipping"):
@@ -163,7 +168,7 @@ def test_corrupt_shard_is_skipped_and_counted_or_fatal_when_strict(shards, tmp_p
     total = good + len(shard_keys(src[2]))
     assert good <= n < total and len(pipe.dcorr_handler.skipped) >= 1
     with pytest.raises(Exception):
-        list(make_pipeline(LoaderConf(shards=(str(bad / "*.tar"),), mode="pretrain", n=32, batch=1,
+        list(make_pipeline(LoaderConf(shards=(str(bad / "*.tar"),), mode="pretrain", num_kept=32, batch=1,
                                       resampled=False, shuffle=0, strict=True, min_kept=0)))
 
 
@@ -173,17 +178,17 @@ def test_decoder_refuses_pickle_members(tmp_path):
 
     import webdataset as wds
 
-    from dcorr.model.data import decode
+    from dcorr.manifests.codec import SampleError, decode_sample
 
     with wds.TarWriter(str(tmp_path / "evil.tar")) as w:
         w.write({"__key__": "k", "meta.json": b"{}", "payload.pyd": pickle.dumps({"x": 1})})
     sample = next(iter(wds.WebDataset(str(tmp_path / "evil.tar"), shardshuffle=False)))
-    with pytest.raises(ValueError, match="only .npy and .json"):
-        decode(sample)
+    with pytest.raises(SampleError, match="refusing member 'payload.pyd'"):
+        decode_sample(sample)
     buf = io.BytesIO()
     np.save(buf, np.array([{"a": 1}], dtype=object), allow_pickle=True)
-    with pytest.raises(ValueError):
-        decode({"__key__": "k", "corr.npy": buf.getvalue()})
+    with pytest.raises(SampleError, match="dtype object"):
+        decode_sample({"__key__": "k", "corr.npy": buf.getvalue(), "kept.npy": b"", "score.npy": b"", "meta.json": b"{}"})
 
 
 def test_pruner_as_build_filter(finetuned, tmp_path):

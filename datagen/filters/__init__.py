@@ -12,12 +12,16 @@ from . import pruner, ransac
 
 @dataclass(frozen=True)
 class FilterConf:
-    name: str = "ransac"
-    threshold_px: float = 1.0  # at 3 px MAGSAC keeps near misses
+    name: str = field(default="ransac", metadata={"flag": "filter", "choices": ("none", "ransac", "pruner"), "help":
+                      "none | ransac (USAC MAGSAC: F, or E with intrinsics) | pruner (--checkpoint)"})
+    threshold_px: float = field(default=1.0, metadata={"flag": "ransac-px", "min": 1e-6,  # at 3 px MAGSAC keeps near misses
+                                                       "help": "MAGSAC inlier threshold (px)"})
     confidence: float = 0.999
     max_iters: int = 10000
-    checkpoint: str | None = None  # pruner filter: a fine-tuned dcorr checkpoint
-    pruner_th: float = 1e-4  # pruner filter: keep if the symmetric epipolar distance under Ê is below
+    checkpoint: str | None = field(default=None, metadata={"flag": "checkpoint",
+                                                           "help": "--filter pruner: a fine-tuned dcorr pruner checkpoint"})
+    pruner_th: float = field(default=1e-4, metadata={"flag": "pruner-th", "min": 1e-12,
+                                                     "help": "--filter pruner: keep if the epipolar distance under Ê is below"})
 
 
 @dataclass

@@ -4,12 +4,9 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from ..labels import to_normalised
+
 MIN_POINTS = 8
-
-
-def normalise(pts: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """(N, 2) pixels → (N, 2) normalised camera coordinates (K⁻¹ x)."""
-    return ((pts - K[:2, 2]) / np.array([K[0, 0], K[1, 1]])).astype(np.float64)
 
 
 def ransac_filter(corr: np.ndarray, K1, K2, conf, seed: int, sizes=None):
@@ -24,7 +21,8 @@ def ransac_filter(corr: np.ndarray, K1, K2, conf, seed: int, sizes=None):
     try:
         if K1 is not None and K2 is not None:
             f = (K1[0, 0] + K1[1, 1] + K2[0, 0] + K2[1, 1]) / 4
-            model, mask = cv2.findEssentialMat(normalise(p1, K1), normalise(p2, K2), np.eye(3),
+            # K⁻¹x without undistortion, as before: MAGSAC's threshold is in (near-)pixels / f
+            model, mask = cv2.findEssentialMat(to_normalised(p1, K1), to_normalised(p2, K2), np.eye(3),
                                                method=cv2.USAC_MAGSAC, prob=conf.confidence,
                                                threshold=conf.threshold_px / f, maxIters=conf.max_iters)
             kind = "E"

@@ -7,7 +7,7 @@ higher = more confident). N ≤ num_corr.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Callable, Protocol
 
 import numpy as np
@@ -16,15 +16,30 @@ from ..frames import Frame
 from . import sift
 
 
+NAMES = ("sift-nn | sift-ratio | sift-mutual | lightglue-disk (lightglue) | lightglue-aliked | xfeat-lighterglue | "
+         "loftr-outdoor (loftr) | loftr-indoor")
+
+
 @dataclass(frozen=True)
 class MatcherConf:
-    name: str = "sift-nn"
-    num_corr: int = 2000
-    ratio: float = 0.8  # Lowe ratio for sift-ratio
-    n_features: int = 2000
-    device: str = "auto"  # learned matchers: auto | cpu | cuda
-    weights: str | None = None  # learned matchers: the user's own matcher checkpoint instead of the cache file
-    max_side: int | None = None  # learned matchers: long side they see (None: LightGlue family 1024, LoFTR 640)
+    name: str = field(default="sift-nn", metadata={"flag": "matcher", "help": NAMES})
+    num_corr: int = field(default=2000, metadata={"flag": "num-corr", "min": 8,
+                                                  "help": "N: most putative matches kept per pair (highest scores)"})
+    ratio: float = field(default=0.8, metadata={"flag": "ratio", "min": 0.0, "max": 1.0,
+                                                "help": "Lowe ratio of sift-ratio"})
+    n_features: int = field(default=2000, metadata={"flag": "n-features", "min": 16,
+                                                    "help": "keypoints per image (SIFT; learned extractors' top-k)"})
+    weights: str | None = field(default=None, metadata={"flag": "weights",
+                                                        "help": "learned matchers: your own matcher checkpoint"})
+    max_side: int | None = field(default=None, metadata={"flag": "max-side", "min": 32,
+                                                         "help": "learned matchers: long side (default LightGlue 1024, LoFTR 640)"})
+
+
+@dataclass(frozen=True)
+class Runtime:
+    """How matchers run, not what they produce: never part of a dataset's config or samples."""
+
+    device: str = "auto"  # learned matchers: auto | cpu | cuda[:N]
     batch: int = 8  # learned matchers on CUDA: pairs of equal shape per forward pass
 
 
@@ -36,19 +51,19 @@ class Matcher(Protocol):
     def match(self, fa: object, fb: object) -> tuple[np.ndarray, np.ndarray]: ...
 
 
-MATCHERS: dict[str, Callable[[MatcherConf], Matcher]] = {
-    "sift-nn": lambda c: sift.SiftMatcher(c, mode="nn"),
-    "sift-ratio": lambda c: sift.SiftMatcher(c, mode="ratio"),
-    "sift-mutual": lambda c: sift.SiftMatcher(c, mode="mutual"),
+MATCHERS: dict[str, Callable[[MatcherConf, Runtime], Matcher]] = {
+    "sift-nn": lambda c, r: sift.SiftMatcher(c, mode="nn"),
+    "sift-ratio": lambda c, r: sift.SiftMatcher(c, mode="ratio"),
+    "sift-mutual": lambda c, r: sift.SiftMatcher(c, mode="mutual"),
     # kornia's learned matchers, imported on first use (kornia's import costs ~1 s)
-    "lightglue-disk": lambda c: _learned().LightGlueMatcher(c, "disk", "lightglue-disk"),
-    "lightglue-aliked": lambda c: _learned().LightGlueMatcher(c, "aliked", "lightglue-aliked"),
-    "xfeat-lighterglue": lambda c: _learned().LightGlueMatcher(c, "xfeat", "xfeat-lighterglue"),
-    "loftr-outdoor": lambda c: _learned().LoFTRMatcher(c, "loftr-outdoor"),
-    "loftr-indoor": lambda c: _learned().LoFTRMatcher(c, "loftr-indoor"),
+    "lightglue-disk": lambda c, r: _learned().LightGlueMatcher(c, r, "disk", "lightglue-disk"),
+    "lightglue-aliked": lambda c, r: _learned().LightGlueMatcher(c, r, "aliked", "lightglue-aliked"),
+    "xfeat-lighterglue": lambda c, r: _learned().LightGlueMatcher(c, r, "xfeat", "xfeat-lighterglue"),
+    "loftr-outdoor": lambda c, r: _learned().LoFTRMatcher(c, r, "loftr-outdoor"),
+    "loftr-indoor": lambda c, r: _learned().LoFTRMatcher(c, r, "loftr-indoor"),
 }
 ALIASES: dict[str, str] = {"loftr": "loftr-outdoor", "lightglue": "lightglue-disk"}
-LEARNED = frozenset({"lightglue-disk", "lightglue-aliked", "xfeat-lighterglue", "loftr-outdoor", "loftr-indoor"})
+LEARNED = frozenset(name for name in MATCHERS if not name.startswith("sift-"))  # kornia's, with weight files
 
 
 def _learned():
@@ -64,8 +79,8 @@ def resolve(name: str) -> str:
     return name
 
 
-def make_matcher(conf: MatcherConf) -> Matcher:
-    return MATCHERS[resolve(conf.name)](conf)
+def make_matcher(conf: MatcherConf, runtime: Runtime = Runtime()) -> Matcher:
+    return MATCHERS[resolve(conf.name)](conf, runtime)
 
 
 def cap(corr: np.ndarray, score: np.ndarray, num_corr: int) -> tuple[np.ndarray, np.ndarray]:

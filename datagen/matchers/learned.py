@@ -22,17 +22,10 @@ _MODELS: dict[tuple, object] = {}  # one model set per process and config: units
 
 
 def pick_device(name: str):
-    import os
+    from dcorr.model.runtime import follow_omp_threads, pick_device as pick
 
-    import torch
-
-    if os.environ.get("OMP_NUM_THREADS", "").isdigit():  # build workers: one thread each, one process per core
-        torch.set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise ValueError("--device cuda asked for, but torch sees no CUDA device")
-    return torch.device(name)
+    follow_omp_threads()  # build workers: one thread each, one process per core
+    return pick(name)
 
 
 def _load(path) -> dict:
@@ -136,9 +129,9 @@ def _extractor(kind: str, path, n: int, device):
 class LightGlueMatcher(_Batched):
     """kind: 'disk' | 'aliked' | 'xfeat' (XFeat + LighterGlue)."""
 
-    def __init__(self, conf, kind: str, name: str):
-        self.conf, self.kind, self.name = conf, kind, name
-        self.device = pick_device(conf.device)
+    def __init__(self, conf, runtime, kind: str, name: str):
+        self.conf, self.kind, self.name, self.batch = conf, kind, name, runtime.batch
+        self.device = pick_device(runtime.device)
         self.max_side = conf.max_side or 1024
         key = (name, conf.weights, str(self.device), conf.n_features)
         if key not in _MODELS:
@@ -172,7 +165,7 @@ class LightGlueMatcher(_Batched):
         empty = (np.zeros((0, 4), np.float32), np.zeros((0,), np.float32))
         out: list = [empty] * len(pairs)
         keys = [(len(fa.kpts), len(fb.kpts)) if min(len(fa.kpts), len(fb.kpts)) >= 2 else None for fa, fb in pairs]
-        for chunk in batches(keys, self.batched(), self.conf.batch):
+        for chunk in batches(keys, self.batched(), self.batch):
             data = {}
             for side in (0, 1):
                 fs = [pairs[k][side] for k in chunk]
@@ -194,12 +187,12 @@ class LightGlueMatcher(_Batched):
 class LoFTRMatcher(_Batched):
     """Detector-free: per-frame 'features' are LoFTR's backbone maps (coarse + fine), computed once."""
 
-    def __init__(self, conf, name: str, random_weights: bool = False):
+    def __init__(self, conf, runtime, name: str, random_weights: bool = False):
         import torch
         from kornia.feature import LoFTR
 
-        self.conf, self.name = conf, name
-        self.device = pick_device(conf.device)
+        self.conf, self.name, self.batch = conf, name, runtime.batch
+        self.device = pick_device(runtime.device)
         self.max_side = conf.max_side or 640
         key = (name, conf.weights, str(self.device), random_weights)
         if key not in _MODELS:
@@ -229,7 +222,7 @@ class LoFTRMatcher(_Batched):
 
         out: list = [None] * len(pairs)
         amp = self.device.type == "cuda"
-        for chunk in batches([(fa["size"], fb["size"]) for fa, fb in pairs], self.batched(), self.conf.batch):
+        for chunk in batches([(fa["size"], fb["size"]) for fa, fb in pairs], self.batched(), self.batch):
             data = {f"features{side}": {m: torch.cat([pairs[k][side]["maps"][m] for k in chunk])
                                         for m in ("coarse", "fine")} for side in (0, 1)}
             with torch.inference_mode(), torch.autocast(self.device.type, dtype=torch.float16, enabled=amp):

@@ -6,7 +6,6 @@ renderers) is opened inside the worker.
 from __future__ import annotations
 
 import glob
-import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -25,6 +24,7 @@ class SourceSpec:
     path: str
     files: tuple[str, ...] = ()  # image folder: the ordered file list
     error: str = ""  # kind == 'invalid': why
+    status: str = ""  # kind == 'invalid': the manifest status to record (default no_media)
 
 
 class SourceError(ValueError):
@@ -32,7 +32,7 @@ class SourceError(ValueError):
 
 
 def _media_in_folder(folder: Path) -> tuple[list[Path], list[Path]]:
-    entries = sorted(p for p in folder.iterdir() if p.is_file() and not p.name.startswith("."))
+    entries = sorted(p for p in folder.iterdir() if p.is_file() and not p.name.startswith("."))  # regular files only
     vids = [p for p in entries if p.suffix.lower() in VIDEO_EXTS]
     imgs = [p for p in entries if p.suffix.lower() in IMAGE_EXTS]
     return vids, imgs
@@ -50,8 +50,10 @@ def discover(sources: list[str]) -> list[SourceSpec]:
     for s in sources:
         if s.startswith("synthetic:"):
             name = s.split(":", 1)[1] or "default"
-            if name not in synthetic.SCENES:
-                raise SourceError(f"unknown synthetic scene {name!r}; known: {', '.join(sorted(synthetic.SCENES))}")
+            try:
+                synthetic.parse_name(name)
+            except ValueError as e:
+                raise SourceError(str(e)) from None
             specs.append(SourceSpec("synthetic", name))
             continue
         if any(ch in s for ch in "*?["):
@@ -65,7 +67,7 @@ def discover(sources: list[str]) -> list[SourceSpec]:
                 if p.is_dir():
                     specs.extend(_folder_specs(p))
                 elif p.suffix.lower() not in IMAGE_EXTS:
-                    specs.append(SourceSpec("video", str(p)))
+                    specs.append(_file_spec(p))
             if imgs:
                 specs.append(SourceSpec("images", s, tuple(str(p) for p in imgs)))
             continue
@@ -80,14 +82,20 @@ def discover(sources: list[str]) -> list[SourceSpec]:
         p = Path(s)
         if not p.exists():
             raise SourceError(f"--source {s!r}: no such file or folder")
-        if p.is_file() and p.suffix.lower() == ".json":
-            specs.append(SourceSpec("posed", str(p)))
-            continue
         if p.is_dir():
             specs.extend(_folder_specs(p))
         else:
-            specs.append(SourceSpec("video", str(p)))
+            specs.append(_file_spec(p))
     return specs
+
+
+def _file_spec(p: Path) -> SourceSpec:
+    """A single file: posed JSON or video. A FIFO, socket or device is never opened (a FIFO named
+    .mp4 would block the decoder forever): it becomes a recorded skip."""
+    if not p.is_file():
+        return SourceSpec("invalid", str(p), error=f"{p} is not a regular file (a FIFO, socket or device)",
+                          status="error")
+    return SourceSpec("posed" if p.suffix.lower() == ".json" else "video", str(p))
 
 
 def _folder_specs(p: Path) -> list[SourceSpec]:
@@ -102,9 +110,9 @@ def _folder_specs(p: Path) -> list[SourceSpec]:
 
 def source_id(index: int, spec: SourceSpec) -> str:
     """A short, dot-free, filesystem-safe id: s003-visp_cube."""
-    stem = Path(spec.path).stem if spec.kind != "synthetic" else f"synthetic-{spec.path}"
-    stem = re.sub(r"[^A-Za-z0-9_-]+", "_", stem)[:40] or "src"
-    return f"s{index:03d}-{stem}"
+    from dcorr.manifests.layout import source_id as make
+
+    return make(index, Path(spec.path).stem if spec.kind != "synthetic" else f"synthetic-{spec.path}")
 
 
 def probe(spec: SourceSpec) -> dict:
@@ -120,19 +128,38 @@ def probe(spec: SourceSpec) -> dict:
     raise ValueError(spec.error or f"invalid source {spec.path}")
 
 
-def read_frames(spec: SourceSpec, indices: list[int], long_side: int | None, seed: int):
+def read_frames(spec: SourceSpec, indices: list[int], long_side: int | None, seed: int, max_pixels: int | None = None):
     """Yield (index, Frame | error string) for the sorted `indices`, streaming."""
     if spec.kind == "video":
         yield from video.read(spec.path, indices, long_side)
     elif spec.kind == "images":
-        yield from images.read(spec.files, indices, long_side)
+        yield from images.read(spec.files, indices, long_side, max_pixels)
     elif spec.kind == "synthetic":
         yield from synthetic.read(spec.path, indices, long_side, seed)
     elif spec.kind == "posed":
-        yield from posed.read(spec.path, indices, long_side)
+        yield from posed.read(spec.path, indices, long_side, max_pixels)
     else:
         for i in indices:
             yield i, spec.error
 
 
-__all__ = ["SourceSpec", "SourceError", "discover", "source_id", "probe", "read_frames"]
+def views(spec: SourceSpec, indices: list[int], seed: int) -> dict:
+    """Plan-time geometry of frames (overlap.View: K, pose, depth) for `--pairs overlap`; frames
+    without K, pose or depth map to None. Only synthetic and posed sources can have it."""
+    from ..overlap import View, map_lookup, view_of_frame
+
+    if spec.kind == "synthetic":
+        sc = synthetic.scene(spec.path)
+        out = {}
+        for i in sorted(set(indices)):
+            T = synthetic.pose(sc, i, seed)
+            depth = synthetic.render(sc, T, seed, i)[1]
+            out[i] = View(synthetic.intrinsics(sc), T, (sc.width, sc.height), lambda px, d=depth: map_lookup(d, px))
+        return out
+    if spec.kind == "posed":
+        return {i: (None if isinstance(f, str) else view_of_frame(f)) for i, f in posed.read(spec.path, indices, None)}
+    raise ValueError(f"--pairs overlap needs poses and depth (posed JSON with depth, synthetic, COLMAP / MegaDepth "
+                     f"imports); {spec.kind} source {spec.path} has none")
+
+
+__all__ = ["SourceSpec", "SourceError", "discover", "source_id", "probe", "read_frames", "views"]

@@ -1,5 +1,11 @@
 """Synthetic scenes with exact geometry: textured rectangles ray-cast along a smooth camera path.
 
+`synthetic:NAME` is one of SCENES; `synthetic:NAME@S` is scene S of NAME's family: the same image
+size and camera, a new layout (boxes: number, places, sizes), new textures on every surface, new
+posters and a new camera path, all drawn from the scene seed S. Different scene seeds give
+disjoint scenes (train / eval splits by scene, not only by trajectory); the build seed still
+perturbs the trajectory and the sensor noise.
+
 Each frame comes with exact intrinsics K, world-to-camera pose and a z-depth map, so every
 correspondence has a true label. Textures are real photographs bundled with scikit-image (offline),
 so SIFT and learned features behave as on real images; seeded noise keeps them from being too clean.
@@ -8,7 +14,7 @@ World axes follow OpenCV cameras: x right, y down, z forward.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import lru_cache
 
 import cv2
@@ -85,6 +91,64 @@ SCENES: dict[str, Scene] = {
     # a short, small variant for tests and quick looks
     "small": Scene(quads=_default_quads(), n_frames=60, width=320, height=240, focal=262.5),
 }
+
+
+WALLS = ("gravel", "brick", "coffee", "immunohistochemistry", "grass", "moon", "page", "coins", "text")
+PHOTOS = ("astronaut", "rocket", "chelsea", "hubble_deep_field", "retina", "camera", "coffee", "cat", "moon", "grass",
+          "immunohistochemistry", "brick", "gravel", "coins")
+
+
+def _random_room(rng: np.random.Generator) -> tuple[Quad, ...]:
+    floor = float(rng.uniform(1.3, 1.7))
+    w = rng.choice(WALLS, 4, replace=False)
+    room = [
+        Quad((-5, floor, -1), (10, 0, 0), (0, 0, 9), str(w[0]), tile=float(rng.uniform(1.2, 2.2)), shade=0.9),
+        Quad((-5, -2.5, 7.5), (10, 0, 0), (0, floor + 2.5, 0), str(w[1]), tile=float(rng.choice([0.0, 2.5]))),
+        Quad((-3.5, -2.5, -1), (0, 0, 8.5), (0, floor + 2.5, 0), str(w[2]), tile=float(rng.uniform(1.2, 2.2)), shade=0.8),
+        Quad((3.5, -2.5, 7.5), (0, 0, -8.5), (0, floor + 2.5, 0), str(w[3]), tile=float(rng.uniform(1.2, 2.5))),
+    ]
+    for _ in range(int(rng.integers(1, 4))):  # posters on the back wall
+        pw, ph = rng.uniform(1.2, 2.4), rng.uniform(1.0, 1.8)
+        room.append(Quad((float(rng.uniform(-3.0, 3.0 - pw)), float(rng.uniform(-2.2, -0.2)), 7.45), (float(pw), 0, 0),
+                         (0, float(ph), 0), str(rng.choice(PHOTOS))))
+    for _ in range(int(rng.integers(1, 5))):  # boxes on the floor
+        room += _box(float(rng.uniform(-2.2, 2.2)), float(rng.uniform(2.8, 6.0)), float(rng.uniform(0.5, 1.3)),
+                     float(rng.uniform(0.4, 1.9)), floor, tuple(str(t) for t in rng.choice(PHOTOS, 3)))
+    return tuple(room)
+
+
+def _random_scene(base: Scene, family: str, seed: int) -> Scene:
+    rng = np.random.default_rng([seed, 7919])
+    if family == "plane":
+        quads = (Quad((-4, -3, float(rng.uniform(4.0, 6.0))), (8, 0, float(rng.uniform(-1.5, 1.5))), (0, 6, 0),
+                      str(rng.choice(PHOTOS))),)
+    else:
+        quads = _random_room(rng)
+    sx, ex = rng.uniform(-1.6, -0.6), rng.uniform(0.6, 1.6)
+    return replace(base, quads=quads, start=(float(sx), float(rng.uniform(-0.3, 0.1)), float(rng.uniform(-0.3, 0.3))),
+                   end=(float(ex), float(rng.uniform(-0.1, 0.3)), float(rng.uniform(0.6, 1.6))),
+                   target=(float(rng.uniform(-0.8, 0.8)), float(rng.uniform(0.0, 0.4)), 5.0),
+                   sway=float(rng.uniform(0.3, 0.8)))
+
+
+def parse_name(name: str) -> tuple[str, int | None]:
+    """'default@3' → ('default', 3); 'small' → ('small', None). ValueError for unknown names."""
+    family, at, seed = name.partition("@")
+    family = family or "default"
+    if family not in SCENES:
+        raise ValueError(f"unknown synthetic scene {family!r}; known: {', '.join(sorted(SCENES))} (optionally @SEED)")
+    if not at:
+        return family, None
+    if not seed.isdigit():
+        raise ValueError(f"synthetic:{name}: the scene seed after '@' must be a non-negative integer")
+    return family, int(seed)
+
+
+@lru_cache(maxsize=64)
+def scene(name: str) -> Scene:
+    """The Scene a source name (`default`, `small@4`) stands for."""
+    family, seed = parse_name(name)
+    return SCENES[family] if seed is None else _random_scene(SCENES[family], family, seed)
 
 
 @lru_cache(maxsize=32)
@@ -213,12 +277,12 @@ def raycast_depth(scene: Scene, T: np.ndarray, pts: np.ndarray) -> np.ndarray:
 
 
 def probe(name: str) -> dict:
-    sc = SCENES[name]
+    sc = scene(name)
     return {"n_frames": sc.n_frames, "fps": sc.fps, "width": sc.width, "height": sc.height}
 
 
 def read(name: str, indices: list[int], long_side: int | None, seed: int):
-    sc = SCENES[name]
+    sc = scene(name)
     K = intrinsics(sc)
     for i in sorted(set(indices)):
         T = pose(sc, i, seed)
@@ -230,7 +294,7 @@ def write_video(name: str, path: str, seed: int = 0, n_frames: int | None = None
     """Encode a scene's frames to a video file with PyAV (H.264 when available, else MPEG-4)."""
     import av
 
-    sc = SCENES[name]
+    sc = scene(name)
     n = n_frames or sc.n_frames
     with av.open(path, "w") as out:
         try:

@@ -1,0 +1,15 @@
+"""Importers: common layouts → the `dcorr-posed/1` JSON (see sources/posed.py) or straight to a
+dataset. One module each:
+  layouts    TUM RGB-D, ScanNet exports, calibrated stereo rigs, rectified disparity pairs
+  colmap     COLMAP models (covisibility pairs) and pycolmap SfM runs
+  megadepth  MegaDepth scenes: undistorted SfM + h5 depth maps, overlap pairs
+  hdf5       OANet / CLNet HDF5 dumps → dcorr shards + manifests
+A malformed input is an ImporterError: one line naming the file and what is wrong."""
+from .common import ImporterError
+from .colmap import colmap_to_posed, run_sfm, video_frames
+from .hdf5 import hdf5_to_dataset
+from .layouts import disparity_pair_to_posed, scannet_to_posed, stereo_rig_to_posed, tum_to_posed
+from .megadepth import megadepth_to_posed
+
+__all__ = ["ImporterError", "colmap_to_posed", "disparity_pair_to_posed", "hdf5_to_dataset", "megadepth_to_posed",
+           "run_sfm", "scannet_to_posed", "stereo_rig_to_posed", "tum_to_posed", "video_frames"]

@@ -1,0 +1,126 @@
+"""OANet / CLNet HDF5 dumps (yfcc-sift-2000-*.hdf5, sun3d-sift-2000-*.hdf5) → dcorr shards + manifests.
+
+Groups xs, ys, Rs, ts, ratios, mutuals, cx1s, cy1s, cx2s, cy2s, f1s, f2s, one dataset per pair
+"0", "1", …: xs (1, N, 4) normalised, ys (N, 1) the GT epipolar distance. Written through the
+same writer, row builder and label statistics as `dcorr build` (one unit, gate `gt`): pixels from
+the stored normalisation, gt_err = the dump's epipolar distances, kept = all (the dump has no
+filter), score = 1 − ratio, GT pose in meta. A pair whose t is zero or not finite has no epipolar
+geometry and is recorded as a skip (status error), not imported as ok.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from dcorr.manifests.codec import encode_sample
+from dcorr.manifests.layout import Layout, pair_key, unit_name, write_json
+from dcorr.manifests.reader import summary_doc
+
+from ..filters import FilterConf
+from ..labels import EPI_TH, Labels
+from ..matchers import MatcherConf
+from ..sources import SourceSpec
+from ..worker import Unit, UnitConf, base_row, label_stats
+from ..writer import UnitWriter
+from .common import ImporterError
+
+HDF5_GROUPS = ("xs", "ys", "Rs", "ts", "ratios", "mutuals", "cx1s", "cy1s", "cx2s", "cy2s", "f1s", "f2s")
+REQUIRED = ("xs", "ys", "Rs", "ts", "cx1s", "cy1s", "cx2s", "cy2s", "f1s", "f2s")
+CONF = UnitConf(MatcherConf(name="hdf5-import"), FilterConf(name="none"))
+
+
+def _pair(h5, k: str, path) -> dict:
+    try:
+        g = {name: np.asarray(h5[name][k], np.float64) for name in REQUIRED}
+    except KeyError as e:
+        raise ImporterError(f"{path}: pair {k!r} is missing from a group ({e})") from None
+    ratio = np.asarray(h5["ratios"][k], np.float64).reshape(-1) if "ratios" in h5 and k in h5["ratios"] else None
+    return {**g, "ratio": ratio}
+
+
+def _intrinsics(g: dict) -> tuple[np.ndarray, np.ndarray, tuple, tuple]:
+    f1, f2 = g["f1s"].reshape(-1), g["f2s"].reshape(-1)
+    f1 = np.r_[f1, f1][:2] if f1.size == 1 else f1[:2]
+    f2 = np.r_[f2, f2][:2] if f2.size == 1 else f2[:2]
+    c1 = (float(g["cx1s"].ravel()[0]), float(g["cy1s"].ravel()[0]))
+    c2 = (float(g["cx2s"].ravel()[0]), float(g["cy2s"].ravel()[0]))
+    K1 = np.array([[f1[0], 0, c1[0]], [0, f1[1], c1[1]], [0, 0, 1]])
+    K2 = np.array([[f2[0], 0, c2[0]], [0, f2[1], c2[1]], [0, 0, 1]])
+    return K1, K2, c1, c2
+
+
+def _size(c) -> list[int]:
+    return [int(round(2 * c[0] + 1)), int(round(2 * c[1] + 1))]  # centred principal point
+
+
+def _frame(k: int, c, K) -> dict:
+    return {"index": k, "name": "", "timestamp": None, "size": _size(c), "scale": 1.0, "K": K.tolist(), "dist": None,
+            "gt_note": "size estimated as 2·c"}
+
+
+def _one(unit: Unit, k: str, g: dict, path) -> tuple[dict, dict | None]:
+    idx = int(k)
+    key = pair_key(unit.source_id, idx, idx)
+    row = base_row(unit, CONF, key, idx, idx)
+    xs, ys = g["xs"].reshape(-1, 4), g["ys"].reshape(-1)
+    R, t = g["Rs"].reshape(3, 3), g["ts"].reshape(3)
+    K1, K2, c1, c2 = _intrinsics(g)
+    row.update(n_putative=len(xs), width0=_size(c1)[0], height0=_size(c1)[1], width1=_size(c2)[0],
+               height1=_size(c2)[1], gate="gt")
+    if len(ys) != len(xs):
+        return {**row, "status": "error", "error": f"ys has {len(ys)} entries for {len(xs)} correspondences"}, None
+    if not np.all(np.isfinite(t)) or np.linalg.norm(t) < 1e-9 or not np.all(np.isfinite(R)):
+        return {**row, "status": "error", "error": "the GT pose is not finite or t is zero (no epipolar geometry)"}, None
+    corr = np.c_[xs[:, :2] * K1[[0, 1], [0, 1]] + c1, xs[:, 2:] * K2[[0, 1], [0, 1]] + c2].astype(np.float32)
+    kept = np.ones(len(corr), bool)
+    labels = Labels("epipolar", ys, ys < EPI_TH, np.ones(len(ys), bool), ys)
+    row.update(n_kept=len(corr), status="ok", **label_stats(labels, kept))
+    ratio = g["ratio"] if g["ratio"] is not None and len(g["ratio"]) == len(corr) else np.zeros(len(corr))
+    meta = {"key": key, "source": str(path), "source_kind": "hdf5", "domain": "",
+            "frames": [_frame(idx, c1, K1), _frame(idx, c2, K2)], "matcher": {"name": "hdf5-import"},
+            "filter": {"name": "none"}, "filter_model": None, "filter_model_kind": None, "resize_long_side": None,
+            "normalisation": {"kind": "intrinsics"}, "gt": {"R": R.tolist(), "t": t.tolist(), "label_kind": "epipolar"},
+            "seed": 0}
+    arrays = {"corr": corr, "kept": kept, "score": (1 - ratio).astype(np.float32), "gt_err": ys.astype(np.float32)}
+    return row, encode_sample(key, arrays, meta)
+
+
+def _keys(h5, path) -> list[str]:
+    missing = [g for g in REQUIRED if g not in h5]
+    if missing:
+        raise ImporterError(f"{path}: missing groups {missing} (expected {', '.join(HDF5_GROUPS)})")
+    bad = [k for k in h5["xs"].keys() if not k.isdigit()]
+    if bad:
+        raise ImporterError(f"{path}: group xs has non-integer pair name {bad[0]!r} (expected \"0\", \"1\", …)")
+    return sorted(h5["xs"].keys(), key=int)
+
+
+def hdf5_to_dataset(path: Path, out: Path, shard_maxcount: int = 1000, name: str | None = None) -> dict:
+    import h5py
+
+    out = Path(out)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise ImporterError(f"--out {out}: must be a new or empty folder")
+    stem = (name or Path(path).stem).replace(".", "_")
+    sid = f"h5-{stem}"
+    unit = Unit(unit_name(sid, 0), SourceSpec("hdf5", str(path)), sid, "", ())
+    try:
+        h5 = h5py.File(path, "r")
+    except OSError as e:
+        raise ImporterError(f"{path}: not a readable HDF5 file ({e})") from None
+    with h5:
+        keys = _keys(h5, path)
+        out.mkdir(parents=True, exist_ok=True)
+        writer = UnitWriter(out, unit.name, shard_maxcount, 512e6)
+        rows = []
+        for k in keys:
+            row, sample = _one(unit, k, _pair(h5, k, path), path)
+            if sample is not None:
+                row["shard"] = writer.write(sample)
+            rows.append(row)
+        writer.commit(rows)
+    summary = summary_doc(out, {"importer": "hdf5", "source": str(path)}, 0, {}, True, importer="hdf5",
+                          source=str(path))
+    write_json(Layout(out).dataset_json, summary)
+    return summary

@@ -1,0 +1,103 @@
+"""Per-sample transforms: a decoded sample → the tensors one training / evaluation step reads.
+
+pretrain  the correspondences CorrMAE reconstructs, chosen by `pretrain_on`:
+            kept  the filter's kept set (the matcher + filter setting of the ablation)
+            gt    the matches true under the sample's GT (the paper's CorrMAE† input)
+            all   every putative match
+          at most M of them, drawn without replacement. Never padded by repetition: a repeated
+          correspondence could sit on both sides of the mask and be copied instead of reconstructed
+          (with repeats, kept = 64 / 128 / 256 / 400 of M = 512 left 96 / 79 / 47 / 18 % of masked
+          targets with an exact visible copy). Short sets are batched with sets of similar size and
+          trimmed to the batch's smallest (`data.bucket_batches`).
+finetune  N putatives (sampled, or padded with random points labelled exactly under the GT E),
+          GT epipolar distances, R, t, E and the virtual correspondences of the essential loss.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from dcorr.manifests.geometry import essential, network_coords, primary_inliers, sym_epipolar
+
+PRETRAIN_ON = ("kept", "gt", "all")
+
+
+def virtual_correspondences(E: np.ndarray, n: int = 20) -> np.ndarray:
+    """Virtual correspondences exactly on the GT geometry: an n × n grid p in [−1, 1)² in image 1,
+    each paired with the point of its epipolar line E p closest to p in image 2 → (n², 4).
+    (cv2.correctMatches gives the optimal correction but costs ~26 ms a pair; this is closed form.)"""
+    g = np.linspace(-1, 1, n, endpoint=False)
+    p = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2)
+    line = np.c_[p, np.ones(len(p))] @ E.T  # (a, b, c): a x + b y + c = 0 in image 2
+    ab = line[:, :2]
+    off = (np.sum(ab * p, 1) + line[:, 2]) / np.maximum(np.sum(ab * ab, 1), 1e-15)
+    q = p - off[:, None] * ab
+    return np.concatenate([p, q], 1).astype(np.float32)
+
+
+def sym_epi_rows(x: np.ndarray, E: np.ndarray) -> np.ndarray:
+    """Symmetric epipolar distance of (N, 4) correspondences."""
+    return sym_epipolar(x[:, :2].astype(np.float64), x[:, 2:].astype(np.float64), E)
+
+
+class Transform:
+    """Per-sample transform; returns None to skip (counted by reason in self.skips)."""
+
+    def __init__(self, conf, rng: np.random.Generator):
+        self.conf, self.rng = conf, rng
+        self.skips: dict[str, int] = {}
+
+    def _skip(self, why: str):
+        self.skips[why] = self.skips.get(why, 0) + 1
+        return None
+
+    def __call__(self, s: dict):
+        x = network_coords(s["corr"], s["meta"])
+        if self.conf.mode == "pretrain":
+            return self._pretrain(s, x)
+        return self._finetune(s, x)
+
+    def _selection(self, s: dict) -> np.ndarray | None:
+        on = self.conf.pretrain_on
+        if on == "kept":
+            return s["kept"]
+        if on == "all":
+            return np.ones(len(s["corr"]), bool)
+        return primary_inliers(s)  # gt: None without GT
+
+    def _pretrain(self, s: dict, x: np.ndarray):
+        sel = self._selection(s)
+        if sel is None:
+            return self._skip("no_gt")
+        idx = np.flatnonzero(sel)
+        if len(idx) < self.conf.min_kept:
+            return self._skip("few_kept" if self.conf.pretrain_on != "gt" else "few_gt_inliers")
+        m = min(self.conf.num_kept, len(idx)) if self.conf.num_kept else len(idx)
+        take = idx[self.rng.permutation(len(idx))[:m]]  # distinct correspondences only
+        return {"corr": torch.from_numpy(x[take]), "index": torch.from_numpy(take.astype(np.int64)),
+                "key": s["__key__"], "source": s["meta"]["source"], "url": s.get("__url__") or ""}
+
+    def _finetune(self, s: dict, x: np.ndarray):
+        meta = s["meta"]
+        gt = meta.get("gt") or {}
+        if "gt_err" not in s or gt.get("R") is None or meta["normalisation"]["kind"] != "intrinsics":
+            return self._skip("no_gt")
+        R, t = np.asarray(gt["R"], np.float64), np.asarray(gt["t"], np.float64)
+        E = essential(R, t)
+        err = s["gt_err"].astype(np.float32)
+        n_have, n = len(x), self.conf.num_corr
+        if n == 0:
+            pass  # evaluation on the stored putative set
+        elif n_have >= n:
+            idx = np.sort(self.rng.choice(n_have, n, replace=False))
+            x, err = x[idx], err[idx]
+        else:  # pad with random correspondences inside the data's range, labelled exactly under E
+            lo, hi = x.min(0), x.max(0)
+            pad = (lo + (hi - lo) * self.rng.random((n - n_have, 4))).astype(np.float32)
+            x = np.concatenate([x, pad])
+            err = np.concatenate([err, sym_epi_rows(pad, E).astype(np.float32)])
+        return {"corr": torch.from_numpy(x), "gt_err": torch.from_numpy(err),
+                "R": torch.from_numpy(R.astype(np.float32)), "t": torch.from_numpy(t.astype(np.float32)),
+                "E": torch.from_numpy(E.astype(np.float32)),
+                "virt": torch.from_numpy(virtual_correspondences(E, self.conf.virtual)),
+                "key": s["__key__"], "source": meta["source"], "url": s.get("__url__") or ""}

@@ -1,0 +1,124 @@
+"""Distributors: run planned work units and report progress (img2dataset's reader → writer →
+distributor split: `build.plan` reads, `datagen.worker.run_unit` writes, this module distributes).
+
+Every executor calls the same `run_unit(unit, conf, out)`, which commits its unit atomically, so a
+unit may be re-run after any failure (a retry, a resumed build) and leaves the same bytes.
+  local  one process (workers = 1) or a forkserver pool of one-threaded processes
+  ray    one Ray task per unit on an existing or a local Ray cluster (`ray_executor.py`)
+"""
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import signal
+import time
+from contextlib import contextmanager
+
+from dcorr.datagen.worker import run_unit
+
+_QUEUE = None
+_RUNTIME = None
+ONE_THREAD = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+class Interrupted(Exception):
+    """Ctrl-C or SIGTERM during a build: the caller reports how many units were committed."""
+
+
+@contextmanager
+def progress_bar(total: int, units: int, quiet: bool):
+    """A rich bar over pairs (with units done, pairs/s and ETA); yields advance(pairs, units=0)."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    cols = (TextColumn("[bold]build"), BarColumn(), MofNCompleteColumn(), TextColumn("pairs"),
+            TextColumn("· {task.fields[units]}/" + str(units) + " units"), TextColumn("{task.fields[rate]} pairs/s"),
+            TimeRemainingColumn())
+    with Progress(*cols, disable=quiet, transient=False) as bar:
+        task = bar.add_task("build", total=total, rate="-", units=0)
+        t0, state = time.perf_counter(), {"units": 0}
+
+        def advance(n: int, done_units: int = 0) -> None:
+            state["units"] += done_units
+            bar.advance(task, n)
+            dt = time.perf_counter() - t0
+            bar.update(task, units=state["units"], rate=f"{bar.tasks[task].completed / dt:.1f}" if dt > 0 else "-")
+
+        yield advance
+
+
+@contextmanager
+def sigterm_as_interrupt():
+    """SIGTERM (a scheduler stopping the job) takes the Ctrl-C path: stop workers, one line, exit."""
+    def raise_(*_):
+        raise KeyboardInterrupt
+
+    old = signal.signal(signal.SIGTERM, raise_)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
+def _init_worker(q, runtime):
+    global _QUEUE, _RUNTIME
+    _QUEUE, _RUNTIME = q, runtime
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and stops the pool
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
+def _run(args):
+    unit, uconf, out = args
+    return unit.name, run_unit(unit, uconf, out, _QUEUE.put, _RUNTIME)
+
+
+def _drain(q, advance) -> None:
+    n = 0
+    while True:
+        try:
+            n += q.get_nowait()
+        except Exception:  # noqa: BLE001 - queue.Empty from either queue kind
+            break
+    if n:
+        advance(n)
+
+
+def run_local(tasks: list, out: str, workers: int, advance, runtime=None) -> None:
+    """tasks: [(Unit, UnitConf)]. workers = 1 runs in this process."""
+    from dcorr.datagen.matchers import Runtime
+
+    runtime = runtime or Runtime()
+    if workers == 1:
+        for u, uconf in tasks:
+            run_unit(u, uconf, out, advance, runtime)
+            advance(0, 1)
+        return
+    # forkserver: workers fork from a clean server that has imported the worker once (webdataset
+    # pulls in torch: ~1 s per spawned process), and never inherit this process's progress thread
+    ctx = mp.get_context("forkserver")
+    ctx.set_forkserver_preload(["dcorr.datagen.worker"])
+    q = ctx.Queue()
+    saved = {k: os.environ.get(k) for k in ONE_THREAD}
+    os.environ.update(ONE_THREAD)  # read by the server's BLAS / OpenMP at import: one thread per worker
+    try:
+        pool = ctx.Pool(workers, initializer=_init_worker, initargs=(q, runtime), maxtasksperchild=64)
+    finally:
+        for k, v in saved.items():
+            os.environ.pop(k) if v is None else os.environ.__setitem__(k, v)
+    try:
+        pending = pool.imap_unordered(_run, [(u, uconf, out) for u, uconf in tasks])
+        done = 0
+        while done < len(tasks):
+            try:
+                pending.next(timeout=0.2)
+                done += 1
+                advance(0, 1)
+            except mp.TimeoutError:
+                pass
+            _drain(q, advance)
+        _drain(q, advance)
+        pool.close()
+    except BaseException:
+        pool.terminate()
+        raise
+    finally:
+        pool.join()

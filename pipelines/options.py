@@ -1,0 +1,175 @@
+"""Build options, stated once: on the config dataclasses' fields (`metadata={"flag": …, "help": …}`).
+
+From those fields come the `dcorr build` flags (Typer), the spec file's keys, their types, ranges
+and defaults, and the nested config a flat {key: value} set of options makes. A field without a
+"flag" is not an option (it keeps its default). Every value is checked here, whether it comes from
+the command line or from a TOML spec, so both refuse the same nonsense with the same sentence.
+"""
+from __future__ import annotations
+
+import dataclasses
+import inspect
+import math
+import typing
+from dataclasses import dataclass
+from typing import Annotated, Any, Optional
+
+
+class OptionError(ValueError):
+    """A value that does not fit its option; the message names the option (and the file)."""
+
+
+@dataclass(frozen=True)
+class Option:
+    key: str  # spec key and Python name: num_corr
+    path: tuple[str, ...]  # where the value lives in the config tree: ("unit", "matcher", "num_corr")
+    kind: str  # int | float | str | bool | ints | range
+    default: Any
+    help: str
+    optional: bool = False  # None allowed (the default is None)
+    min: float | None = None
+    max: float | None = None
+    choices: tuple[str, ...] | None = None
+    cli: bool = True  # a `dcorr build` flag
+    spec: bool = True  # a spec-file key
+
+    @property
+    def flag(self) -> str:
+        return "--" + self.key.replace("_", "-")
+
+
+def _kind(annotation: str) -> tuple[str, bool]:
+    a = annotation.replace(" ", "")
+    optional = "None" in a.split("|")
+    if a.startswith("tuple[int"):
+        return "ints", optional
+    if a.startswith("tuple[float,float]"):
+        return "range", optional
+    return a.split("|")[0], optional
+
+
+def collect(cls, path: tuple[str, ...] = ()) -> list[Option]:
+    """Options of a config dataclass tree, in field order."""
+    hints = typing.get_type_hints(cls)
+    out: list[Option] = []
+    for f in dataclasses.fields(cls):
+        md = f.metadata
+        if "flag" in md:
+            kind, optional = _kind(f.type if isinstance(f.type, str) else str(f.type))
+            default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+            out.append(Option(md["flag"].replace("-", "_"), (*path, f.name), md.get("kind", kind), default, md["help"],
+                              optional, md.get("min"), md.get("max"), md.get("choices"), md.get("cli", True),
+                              md.get("spec", True)))
+        elif dataclasses.is_dataclass(hints.get(f.name)):
+            out += collect(hints[f.name], (*path, f.name))
+    return out
+
+
+def _number(opt: Option, v, where: str):
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or (opt.kind == "int" and isinstance(v, float)):
+        raise OptionError(f"{where}{opt.key}: expected {'an integer' if opt.kind == 'int' else 'a number'}, got {v!r}")
+    if not math.isfinite(v):
+        raise OptionError(f"{where}{opt.key}: expected a finite number, got {v!r}")
+    if (opt.min is not None and v < opt.min) or (opt.max is not None and v > opt.max):
+        lo = "" if opt.min is None else f"≥ {opt.min:g}"
+        hi = "" if opt.max is None else f"≤ {opt.max:g}"
+        raise OptionError(f"{where}{opt.key}: {v!r} is out of range ({' and '.join(x for x in (lo, hi) if x)})")
+    return float(v) if opt.kind == "float" else int(v)
+
+
+def _ints(opt: Option, v, where: str) -> tuple[int, ...]:
+    if isinstance(v, str):
+        try:
+            v = [int(x) for x in v.split(",") if x.strip()]
+        except ValueError:
+            raise OptionError(f"{where}{opt.key}: expected comma-separated integers, got {v!r}") from None
+    if not isinstance(v, (list, tuple)) or not v:
+        raise OptionError(f"{where}{opt.key}: expected a non-empty list of integers, got {v!r}")
+    return tuple(_number(dataclasses.replace(opt, kind="int"), x, where) for x in v)
+
+
+def _range(opt: Option, v, where: str) -> tuple[float, float]:
+    if isinstance(v, str):
+        lo, colon, hi = v.partition(":")
+        try:
+            v = [float(lo), float(hi)] if colon else None
+        except ValueError:
+            v = None
+    if not isinstance(v, (list, tuple)) or len(v) != 2:
+        raise OptionError(f"{where}{opt.key}: expected LO:HI, got {v!r}")
+    lo, hi = (_number(dataclasses.replace(opt, kind="float"), x, where) for x in v)
+    if lo > hi:
+        raise OptionError(f"{where}{opt.key}: LO {lo:g} is above HI {hi:g}")
+    return lo, hi
+
+
+def check(opt: Option, v, where: str = ""):
+    """A value for `opt` (from the CLI or a spec), converted, or OptionError. where: 'FILE: ' prefix."""
+    if v is None:
+        if opt.optional:
+            return None
+        raise OptionError(f"{where}{opt.key}: a value is required")
+    if opt.kind in ("int", "float"):
+        return _number(opt, v, where)
+    if opt.kind == "bool":
+        if not isinstance(v, bool):
+            raise OptionError(f"{where}{opt.key}: expected true or false, got {v!r}")
+        return v
+    if opt.kind == "ints":
+        return _ints(opt, v, where)
+    if opt.kind == "range":
+        return _range(opt, v, where)
+    if not isinstance(v, str):
+        raise OptionError(f"{where}{opt.key}: expected a string, got {v!r}")
+    if opt.choices and v not in opt.choices:
+        raise OptionError(f"{where}{opt.key}: {v!r} is not one of {', '.join(opt.choices)}")
+    return v
+
+
+def make(cls, values: dict, path: tuple[str, ...] = (), **fixed):
+    """The config dataclass tree for flat option values (keys of `collect(cls)`), defaults elsewhere.
+    fixed: fields given directly (e.g. sources)."""
+    hints = typing.get_type_hints(cls)
+    kw = dict(fixed)
+    for f in dataclasses.fields(cls):
+        if f.name in kw:
+            continue
+        if "flag" in f.metadata:
+            key = f.metadata["flag"].replace("-", "_")
+            if key in values:
+                kw[f.name] = values[key]
+        elif dataclasses.is_dataclass(hints.get(f.name)):
+            kw[f.name] = make(hints[f.name], values, (*path, f.name))
+    return cls(**kw)
+
+
+_PY = {"int": int, "float": float, "str": str, "bool": bool, "ints": str, "range": str}
+
+
+def typer_parameter(opt: Option, default=inspect.Parameter.empty, help_suffix: str = "") -> inspect.Parameter:
+    """A keyword parameter carrying a Typer option for `opt` (for a generated command signature)."""
+    import typer
+
+    kw: dict = {"help": opt.help + help_suffix}
+    if opt.kind in ("int", "float") and opt.min is not None:
+        kw["min"] = opt.min
+    if opt.kind in ("int", "float") and opt.max is not None:
+        kw["max"] = opt.max
+    py = _PY[opt.kind]
+    flag = opt.flag if opt.kind != "bool" else f"{opt.flag}/--no-{opt.flag[2:]}"
+    ann = Annotated[Optional[py] if (opt.optional or default is None) else py, typer.Option(flag, **kw)]
+    shown = opt.default if default is inspect.Parameter.empty else default
+    if opt.kind == "ints" and isinstance(shown, tuple):
+        shown = ",".join(map(str, shown))
+    if opt.kind == "range" and isinstance(shown, tuple):
+        shown = f"{shown[0]:g}:{shown[1]:g}"
+    return inspect.Parameter(opt.key, inspect.Parameter.KEYWORD_ONLY, default=shown, annotation=ann)
+
+
+def table(options: list[Option]) -> str:
+    """A Markdown table of the options (README / docs are generated from this)."""
+    rows = ["| option | default | meaning |", "|---|---|---|"]
+    for o in options:
+        d = o.default if not isinstance(o.default, tuple) else ",".join(map(str, o.default))
+        rows.append(f"| `{o.flag}` | {'none' if d is None else d} | {o.help} |")
+    return "\n".join(rows)
