@@ -70,6 +70,7 @@ def image_size(path: str) -> tuple[int, int] | None:
     """(width, height) from the file header only (Pillow reads no pixels); None if not an image."""
     from PIL import Image
 
+    Image.MAX_IMAGE_PIXELS = None  # dcorr applies its own limit (max_pixels) to the size read here
     try:
         with Image.open(path) as im:
             return im.size

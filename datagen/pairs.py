@@ -11,6 +11,10 @@ import numpy as np
 MODES = ("sequential", "exhaustive", "overlap")
 
 
+class PairError(ValueError):
+    """A source that cannot give the pairs asked for (e.g. --pairs overlap without depth)."""
+
+
 @dataclass(frozen=True)
 class PairConf:
     mode: str = field(default="sequential", metadata={"flag": "pairs", "choices": MODES, "help":

@@ -38,7 +38,7 @@ class UnitConf:
 
     matcher: MatcherConf = field(default_factory=MatcherConf)
     filter: FilterConf = field(default_factory=FilterConf)
-    resize: int = field(default=DEFAULT_LONG_SIDE, metadata={"flag": "resize", "min": 0, "help":
+    resize: int = field(default=DEFAULT_LONG_SIDE, metadata={"flag": "resize", "min": 0, "min_nonzero": 32, "help":
                         "long side for matching (px; 0 = the original size); coordinates stay in original pixels"})
     min_motion_px: float = field(default=2.0, metadata={"flag": "min-motion", "min": 0.0, "help":
                                  "median motion (true where GT exists, else of the filter's inliers) below this (px) → static"})
@@ -272,10 +272,14 @@ def run_unit(unit: Unit, conf: UnitConf, out_dir: str, progress=None, runtime: R
     cv2.setNumThreads(1)  # one process per core: no oversubscription
     run = _UnitRun(unit, conf, out_dir, progress, runtime)
     needed = sorted({f for p in run.pairs for f in p})
-    for idx, frame in read_frames(unit.source, needed, conf.resize or None, conf.seed, conf.max_pixels):
-        run.add_frame(idx, frame)
-    run.flush()
-    run.writer.commit(run.rows)
+    try:
+        for idx, frame in read_frames(unit.source, needed, conf.resize or None, conf.seed, conf.max_pixels):
+            run.add_frame(idx, frame)
+        run.flush()
+        run.writer.commit(run.rows)
+    except OSError:  # disk full, storage gone: the unit stays uncommitted (redone on resume)
+        run.writer.abort()
+        raise
     counts: dict[str, int] = {}
     for r in run.rows:
         counts[r["status"]] = counts.get(r["status"], 0) + 1

@@ -41,6 +41,22 @@ class UnitWriter:
         self.sink.write(sample)  # ShardWriter rolls to the next tar at maxcount / maxsize
         return self.current_shard
 
+    def abort(self) -> None:
+        """After a write failed (disk full): drop the open tar without a second error later. Its
+        bytes stay in DIR/.tmp (invisible, cleared by the next run)."""
+        sink, self.sink = self.sink, None
+        if sink is None:
+            return
+        tar = getattr(getattr(sink, "tarstream", None), "tarstream", None)  # ShardWriter → TarWriter → TarFile
+        try:
+            sink.close()
+        except Exception:  # noqa: BLE001 - the disk is full: closing fails the same way
+            pass
+        if tar is not None:  # mark closed so tarfile's finaliser does not try (and report) again
+            tar.closed = True
+            if hasattr(tar.fileobj, "closed"):
+                tar.fileobj.closed = True
+
     def commit(self, rows: list[dict]) -> None:
         if self.sink is not None:
             self.sink.close()

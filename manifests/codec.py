@@ -85,10 +85,10 @@ def _npy(key: str, name: str, data: bytes, rows: int | None) -> np.ndarray:
         raise SampleError(f"{key}: {name}.npy: dtype {dtype} (contract: {want})")
     if len(shape) != (2 if cols else 1) or (cols and shape[1] != cols):
         raise SampleError(f"{key}: {name}.npy: shape {shape} (contract: {'(N, 4)' if cols else '(N,)'})")
-    if rows is not None and shape[0] != rows:
-        raise SampleError(f"{key}: {name}.npy: {shape[0]} rows, corr.npy has {rows}")
     if int(np.prod(shape)) * dtype.itemsize != len(data) - buf.tell():
         raise SampleError(f"{key}: {name}.npy: header claims {shape}, the member holds {len(data) - buf.tell()} bytes")
+    if rows is not None and shape[0] != rows:
+        raise SampleError(f"{key}: {name}.npy: {shape[0]} rows, corr.npy has {rows}")
     return np.load(io.BytesIO(data), allow_pickle=False)
 
 

@@ -15,11 +15,11 @@ from pathlib import Path
 from dcorr.datagen.filters import FILTERS, FilterConf
 from dcorr.datagen.matchers import LEARNED, MatcherConf, resolve
 from dcorr.datagen.importers import ImporterError
-from dcorr.datagen.pairs import PairConf, by_second, cap, chunk_pairs, select_pairs
+from dcorr.datagen.pairs import PairConf, PairError, by_second, cap, chunk_pairs, select_pairs
 from dcorr.datagen.sources import SourceSpec, discover, probe, source_id
 from dcorr.datagen.sources.posed import PosedError
 from dcorr.datagen.worker import Unit, UnitConf, record_source_failure
-from dcorr.manifests.layout import OWN, DatasetError, Layout, hold, unit_name, write_json
+from dcorr.manifests.layout import LOCK, OWN, DatasetError, Layout, hold, unit_name, write_json
 from dcorr.manifests.reader import Dataset, summary_doc
 
 from . import distribute
@@ -175,7 +175,7 @@ def plan(conf: BuildConf, out: Path, first: int = 0, quiet: bool = False,
         try:
             spec, info = _plan_source(conf, spec, sid, out, quiet)
             pairs = _pairs(conf, spec, info)
-        except (PosedError, ImporterError, DatasetError) as e:  # a malformed source file: its own sentence
+        except (PosedError, ImporterError, DatasetError, PairError) as e:  # a malformed source: its own sentence
             failed.append((placeholder, "error", str(e)[:400]))
             continue
         except Exception as e:  # noqa: BLE001 - zero-byte, truncated, not a video at all
@@ -223,8 +223,10 @@ def _check_config(out: Path, conf: BuildConf | Mixture) -> None:
             raise BuildError(f"{out} holds a dataset built with a different config; use a new --out or --overwrite")
 
 
-def _local_sources(specs: list[SourceSpec]) -> list[Path]:
-    paths = []
+def _local_sources(specs: list[SourceSpec], given: tuple[str, ...] = ()) -> list[Path]:
+    """Every local path a build reads: the --source arguments themselves (a folder, not only its
+    videos) and what they expanded to."""
+    paths = [Path(g).resolve() for g in given if Path(g).exists()]
     for s in specs:
         if s.kind in ("video", "images", "posed", "colmap", "invalid"):
             paths.append(Path(s.path).resolve())
@@ -232,27 +234,24 @@ def _local_sources(specs: list[SourceSpec]) -> list[Path]:
     return paths
 
 
-def prepare_out(out: Path, specs: list[SourceSpec], overwrite: bool) -> None:
-    """Refuse an --out that would mix with or destroy user data; clear only dcorr's own members."""
+def prepare_out(out: Path, specs: list[SourceSpec], overwrite: bool, given: tuple[str, ...] = ()) -> None:
+    """Refuse an --out that would mix with or destroy user data (overlapping a source, a foreign
+    folder); create it. --overwrite itself happens later, under the build lock."""
     target = out.resolve()
-    for src in _local_sources(specs):
+    for src in _local_sources(specs, given):
         if target == src or src.is_relative_to(target) or target.is_relative_to(src):
             raise BuildError(f"--out {out} overlaps the source {src}: dcorr never writes into or around its inputs")
     if out.exists() and not out.is_dir():
         raise BuildError(f"--out {out} exists and is not a folder")
     lay = Layout(out)
-    if out.is_dir() and any(out.iterdir()):
-        foreign = lay.foreign()
-        if not lay.is_dataset() and not lay.manifests.is_dir():
+    foreign = lay.foreign() if out.is_dir() else []
+    if foreign or (out.is_dir() and any(out.iterdir())):
+        if foreign and not lay.is_dataset() and not lay.manifests.is_dir():
             raise BuildError(f"--out {out} is not empty and not a dcorr dataset (holds {', '.join(foreign[:5])}"
                              f"{' …' if len(foreign) > 5 else ''}); use an empty or new folder")
         if overwrite and foreign:
             raise BuildError(f"--overwrite: {out} holds files dcorr did not write ({', '.join(foreign[:5])}"
                              f"{' …' if len(foreign) > 5 else ''}); remove them yourself or use a new --out")
-        if overwrite:
-            for name in OWN:
-                p = out / name
-                shutil.rmtree(p) if p.is_dir() else (p.unlink() if p.exists() else None)
     try:
         out.mkdir(parents=True, exist_ok=True)
         lay.lock.touch()  # the lock file doubles as the write test
@@ -270,8 +269,12 @@ def main(conf: BuildConf | Mixture, out: Path, workers: int | None = None, overw
     _check_device(ex.device)
     out = Path(out)
     part_specs = [discover(list(p.sources)) for p in parts]  # a missing source stops here, before any write
-    prepare_out(out, [s for specs in part_specs for s in specs], overwrite)
+    prepare_out(out, [s for specs in part_specs for s in specs], overwrite, tuple(x for p in parts for x in p.sources))
     with hold(out):
+        if overwrite:  # under the lock: never under a running build's feet; only dcorr's own members
+            for name in OWN - {LOCK}:
+                p = out / name
+                shutil.rmtree(p) if p.is_dir() else (p.unlink() if p.exists() else None)
         _check_config(out, conf)
         return _build(conf, parts, part_specs, out, ex, quiet)
 

@@ -29,6 +29,7 @@ class Option:
     optional: bool = False  # None allowed (the default is None)
     min: float | None = None
     max: float | None = None
+    min_nonzero: float | None = None  # 0 (= off) or at least this
     choices: tuple[str, ...] | None = None
     cli: bool = True  # a `dcorr build` flag
     spec: bool = True  # a spec-file key
@@ -58,8 +59,8 @@ def collect(cls, path: tuple[str, ...] = ()) -> list[Option]:
             kind, optional = _kind(f.type if isinstance(f.type, str) else str(f.type))
             default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
             out.append(Option(md["flag"].replace("-", "_"), (*path, f.name), md.get("kind", kind), default, md["help"],
-                              optional, md.get("min"), md.get("max"), md.get("choices"), md.get("cli", True),
-                              md.get("spec", True)))
+                              optional, md.get("min"), md.get("max"), md.get("min_nonzero"), md.get("choices"),
+                              md.get("cli", True), md.get("spec", True)))
         elif dataclasses.is_dataclass(hints.get(f.name)):
             out += collect(hints[f.name], (*path, f.name))
     return out
@@ -74,6 +75,8 @@ def _number(opt: Option, v, where: str):
         lo = "" if opt.min is None else f"≥ {opt.min:g}"
         hi = "" if opt.max is None else f"≤ {opt.max:g}"
         raise OptionError(f"{where}{opt.key}: {v!r} is out of range ({' and '.join(x for x in (lo, hi) if x)})")
+    if opt.min_nonzero is not None and v != 0 and v < opt.min_nonzero:
+        raise OptionError(f"{where}{opt.key}: {v!r} is out of range (0 for off, or ≥ {opt.min_nonzero:g})")
     return float(v) if opt.kind == "float" else int(v)
 
 

@@ -158,7 +158,9 @@ def views(spec: SourceSpec, indices: list[int], seed: int) -> dict:
         return out
     if spec.kind == "posed":
         return {i: (None if isinstance(f, str) else view_of_frame(f)) for i, f in posed.read(spec.path, indices, None)}
-    raise ValueError(f"--pairs overlap needs poses and depth (posed JSON with depth, synthetic, COLMAP / MegaDepth "
+    from ..pairs import PairError
+
+    raise PairError(f"--pairs overlap needs poses and depth (posed JSON with depth, synthetic, COLMAP / MegaDepth "
                      f"imports); {spec.kind} source {spec.path} has none")
 
 
