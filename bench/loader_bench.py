@@ -78,7 +78,8 @@ def main() -> None:
         sr = step_rate(kind, n, min(batch, 8), a.steps)  # smaller batch on CPU; per-sample rate is what matters
         torch.set_num_threads(1)
         rows.append((mode, n, lr, sr, lr / sr))
-    print(f"\n{'mode':9} {'N/M':>5} {'loader samples/s (1 core)':>26} {'train step samples/s (2 threads)':>33} {'ratio':>7}")
+    print(f"\n{'mode':9} {'N/M':>5} {'loader samples/s (1 core)':>26} "
+          f"{'train step samples/s (2 threads)':>33} {'ratio':>7}")
     for mode, n, lr, sr, ratio in rows:
         print(f"{mode:9} {n:>5} {lr:>26.1f} {sr:>33.2f} {ratio:>7.1f}")
     print("target: ratio ≥ 50 (the loader never starves the step). Model: corrformer-small, C = 128.")

@@ -34,7 +34,8 @@ def load_pairs(data: Path, n: int):
         for a, b in gt["pairs"][:n]:
             ims = [cv2.cvtColor(cv2.imread(str(gt_path.parent / p)), cv2.COLOR_BGR2RGB) for p in (a, b)]
             out.append(([make_frame(k, im, None) for k, im in enumerate(ims)],
-                        lambda c, g=geo, t=t: labels.epipolar_error(c, g["K1"], g["K2"], g["R_1to2"], t, g["D1"], g["D2"])))
+                        lambda c, g=geo, t=t: labels.epipolar_error(c, g["K1"], g["K2"], g["R_1to2"], t, g["D1"],
+                                                                    g["D2"])))
         return "stereo_chessboard (real)", out
     from dcorr.datagen.sources import synthetic
 
@@ -85,7 +86,8 @@ def bare_kornia(m, pairs) -> float:
                     d = m.extractor(x)[0]
                     feats.append((d.keypoints, d.descriptors, x))
             data = {f"image{s}": {"keypoints": k[None], "descriptors": d[None],
-                                  "image_size": torch.tensor([[x.shape[3], x.shape[2]]], dtype=torch.float32, device=m.device)}
+                                  "image_size": torch.tensor([[x.shape[3], x.shape[2]]], dtype=torch.float32,
+                                                             device=m.device)}
                     for s, (k, d, x) in enumerate(feats)}
             m.lightglue(data)
     return len(pairs) / (time.perf_counter() - t0)
@@ -102,7 +104,8 @@ def main() -> None:
 
     what, pairs = load_pairs(args.data, args.pairs)
     print(f"pairs: {len(pairs)} from {what}; device {args.device}; torch threads {torch.get_num_threads()}\n")
-    print(f"{'matcher':20s} {'pairs/s':>8s} {'matches':>8s} {'GT outl.':>9s} {'bare pairs/s':>13s} {'wrapper/bare':>13s}")
+    print(f"{'matcher':20s} {'pairs/s':>8s} {'matches':>8s} {'GT outl.':>9s} {'bare pairs/s':>13s} "
+          f"{'wrapper/bare':>13s}")
     for name in args.matchers.split(","):
         if name in weights.MATCHER_FILES:
             try:

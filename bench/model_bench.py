@@ -86,7 +86,8 @@ def main() -> None:
                     if out.returncode != 0:  # e.g. killed for memory
                         print(f"{enc} B={b} {dev} {'fwd+bwd' if bw else 'fwd'}: failed (exit {out.returncode}) "
                               f"{out.stderr[-300:]}", file=sys.stderr)
-                        rows.append((dev, b, "fwd+bwd" if bw else "fwd", enc, 0, float("nan"), float("nan"), float("nan")))
+                        rows.append((dev, b, "fwd+bwd" if bw else "fwd", enc, 0, float("nan"), float("nan"),
+                                     float("nan")))
                         continue
                     res[enc] = json.loads(out.stdout.strip().splitlines()[-1])
                 base = res.get("clnet", {}).get("ms")

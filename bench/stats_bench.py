@@ -28,9 +28,12 @@ def make(root: Path, rows: int, files: int = 100) -> None:
         kept = (n * rng.uniform(0.05, 0.9, per)).astype(int)
         ok = rng.random(per) > 0.1
         gt = np.where(rng.random(per) > 0.5, 1 - kept / n + rng.normal(0, 0.03, per), np.nan)
-        recs = [{"pair_key": f"f{f}-{i}", "source": f"src{i % 50}", "matcher": ("sift-nn", "sift-ratio", "lightglue-disk")[i % 3],
-                 "filter": "ransac", "status": "ok" if ok[i] else "static", "n_putative": int(n[i]), "n_kept": int(kept[i]),
-                 "outlier_ratio_est": float(1 - kept[i] / n[i]), "outlier_ratio_gt": None if np.isnan(gt[i]) else float(gt[i]),
+        names = ("sift-nn", "sift-ratio", "lightglue-disk")
+        recs = [{"pair_key": f"f{f}-{i}", "source": f"src{i % 50}", "matcher": names[i % 3],
+                 "filter": "ransac", "status": "ok" if ok[i] else "static", "n_putative": int(n[i]),
+                 "n_kept": int(kept[i]),
+                 "outlier_ratio_est": float(1 - kept[i] / n[i]),
+                 "outlier_ratio_gt": None if np.isnan(gt[i]) else float(gt[i]),
                  "kept_precision_gt": None if np.isnan(gt[i]) else 0.95} for i in range(per)]
         pq.write_table(table(recs), root / "manifests" / f"u{f:04d}.parquet")
 

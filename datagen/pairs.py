@@ -18,16 +18,17 @@ class PairError(ValueError):
 @dataclass(frozen=True)
 class PairConf:
     mode: str = field(default="sequential", metadata={"flag": "pairs", "choices": MODES, "help":
-                      "sequential (frame gaps) | exhaustive (all pairs, --max-pairs) | overlap (posed data: --overlap)"})
+                      "sequential (frame gaps) | exhaustive (all pairs, --max-pairs) | overlap (posed: --overlap)"})
     stride: int | None = field(default=None, metadata={"flag": "stride", "min": 1, "help":
                                "sample every STRIDE frames (default 10 at ≤ 30 fps, 20 above; 1 for image folders)"})
     gaps: tuple[int, ...] | None = field(default=None, metadata={"flag": "gaps", "min": 1, "help":
-                                         "frame gaps, e.g. 10,20,40 (default by fps: 10,20,40 / 20,40,80; 1,2,4 images)"})
+                                         "frame gaps, e.g. 10,20,40 (by fps: 10,20,40 / 20,40,80; 1,2,4 images)"})
     max_pairs: int | None = field(default=None, metadata={"flag": "max-pairs", "min": 1,
                                                           "help": "cap pairs per source (seeded sample)"})
     min_covisible: int = field(default=50, metadata={"flag": "min-covisible", "min": 1,
                                                      "help": "COLMAP sources: min shared 3-D points per pair"})
-    overlap: tuple[float, float] = field(default=(0.1, 0.7), metadata={"flag": "overlap", "min": 0.0, "max": 1.0, "help":
+    overlap: tuple[float, float] = field(default=(0.1, 0.7), metadata={"flag": "overlap", "min": 0.0, "max": 1.0,
+                                                                       "help":
                                          "--pairs overlap: keep pairs whose overlap lies in LO:HI"})
 
 

@@ -86,7 +86,7 @@ def resolve(matcher: str, override: str | os.PathLike | None = None) -> tuple[Pa
     """(extractor path or None, matcher path) for a learned matcher; raises MissingWeights at once."""
     ext, main = MATCHER_FILES[matcher]
     paths = [None if ext is None else cache_dir() / ext, Path(override) if override else cache_dir() / main]
-    for name, p in zip((ext, main), paths):
+    for name, p in zip((ext, main), paths, strict=False):
         if p is not None and not p.is_file():
             expected = name if p.parent == cache_dir() else p.name
             hint = "check --weights" if override and p == Path(override) else _hint(FILES[name])

@@ -41,12 +41,15 @@ class UnitConf:
     resize: int = field(default=DEFAULT_LONG_SIDE, metadata={"flag": "resize", "min": 0, "min_nonzero": 32, "help":
                         "long side for matching (px; 0 = the original size); coordinates stay in original pixels"})
     min_motion_px: float = field(default=2.0, metadata={"flag": "min-motion", "min": 0.0, "help":
-                                 "median motion (true where GT exists, else of the filter's inliers) below this (px) → static"})
+                                 "median motion (true under GT, else the filter's inliers') below this (px) → static"})
     min_matches: int = field(default=30, metadata={"flag": "min-matches", "min": 8, "help":
                              "no GT: fewer filter inliers → too_few_matches (shot cuts, no overlap)"})
-    seed: int = field(default=0, metadata={"flag": "seed", "min": 0, "help": "same seed + same input → byte-identical shards"})
-    shard_maxcount: int = field(default=1000, metadata={"flag": "shard-maxcount", "min": 1, "help": "samples per tar at most"})
-    shard_maxsize: float = field(default=512e6, metadata={"flag": "shard-maxsize", "min": 1e4, "help": "bytes per tar at most"})
+    seed: int = field(default=0, metadata={"flag": "seed", "min": 0,
+                                           "help": "same seed + same input → byte-identical shards"})
+    shard_maxcount: int = field(default=1000, metadata={"flag": "shard-maxcount", "min": 1,
+                                                        "help": "samples per tar at most"})
+    shard_maxsize: float = field(default=512e6, metadata={"flag": "shard-maxsize", "min": 1e4,
+                                                          "help": "bytes per tar at most"})
     min_gt_inliers: int = field(default=5, metadata={"flag": "min-gt-inliers", "min": 1, "help":
                                 "GT: fewer GT-true putatives → too_few_matches (the filter never drops a GT pair)"})
     max_pixels: int = field(default=MAX_PIXELS, metadata={"flag": "max-pixels", "min": 1, "help":
@@ -192,7 +195,7 @@ class _UnitRun:
         self.matcher = make_matcher(conf.matcher, runtime)
         self.rows: list[dict] = []
         self.pairs = sorted(unit.pairs, key=lambda p: (p[1], p[0]))
-        self.overlap = dict(zip(unit.pairs, unit.overlap))
+        self.overlap = dict(zip(unit.pairs, unit.overlap, strict=False))
         self.last_use: dict[int, int] = {}
         self.by_second: dict[int, list[int]] = {}
         for i, j in self.pairs:
@@ -237,7 +240,7 @@ class _UnitRun:
             return {}
         try:
             res = self.matcher.match_batch([(p[2][1], p[3][1]) for _, p in ready])
-            return {k: m for (k, _), m in zip(ready, res)}
+            return {k: m for (k, _), m in zip(ready, res, strict=False)}
         except Exception as e:  # noqa: BLE001 - fall back to one pair at a time, which records its own error
             print(f"batched matching failed ({type(e).__name__}: {e}); matching pairs one by one")
             return {}
@@ -262,7 +265,7 @@ class _UnitRun:
         self.pending.clear()
 
 
-def run_unit(unit: Unit, conf: UnitConf, out_dir: str, progress=None, runtime: Runtime = Runtime()) -> dict:
+def run_unit(unit: Unit, conf: UnitConf, out_dir: str, progress=None, runtime: Runtime | None = None) -> dict:
     """Process and commit one unit. Returns counts by status. Never raises for bad input.
 
     progress: optional callable, called with 1 after each pair (a queue's put, a bar's advance).
@@ -270,7 +273,7 @@ def run_unit(unit: Unit, conf: UnitConf, out_dir: str, progress=None, runtime: R
     import cv2
 
     cv2.setNumThreads(1)  # one process per core: no oversubscription
-    run = _UnitRun(unit, conf, out_dir, progress, runtime)
+    run = _UnitRun(unit, conf, out_dir, progress, runtime or Runtime())
     needed = sorted({f for p in run.pairs for f in p})
     try:
         for idx, frame in read_frames(unit.source, needed, conf.resize or None, conf.seed, conf.max_pixels):

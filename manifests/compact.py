@@ -16,7 +16,7 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from .layout import COMPACT_PREFIX, Layout
+from .layout import COMPACT_PREFIX
 from .reader import Dataset
 from .schema import MANIFEST_SCHEMA
 

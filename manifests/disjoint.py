@@ -25,9 +25,11 @@ class Overlap:
 
     def problem(self) -> str | None:
         if self.shared_frames:
-            return f"{self.shared_frames} evaluation frames are also training frames (scenes: {', '.join(self.shared_scenes[:3])})"
+            scenes = ", ".join(self.shared_scenes[:3])
+            return f"{self.shared_frames} evaluation frames are also training frames (scenes: {scenes})"
         if self.shared_scenes:
-            return f"evaluation shares {len(self.shared_scenes)} scene(s) with training: {', '.join(self.shared_scenes[:3])}"
+            scenes = ", ".join(self.shared_scenes[:3])
+            return f"evaluation shares {len(self.shared_scenes)} scene(s) with training: {scenes}"
         return None
 
 
@@ -40,7 +42,8 @@ def _index(roots) -> tuple[set, set] | None:
         except DatasetError:
             return None
         seed = ds.doc.get("seed")
-        for kind, src, f0, f1 in zip(*(t[c].to_pylist() for c in ("source_kind", "source", "frame0", "frame1"))):
+        for kind, src, f0, f1 in zip(*(t[c].to_pylist() for c in ("source_kind", "source", "frame0", "frame1")),
+                                     strict=False):
             tag = seed if kind == "synthetic" else None
             scenes.add((kind, src))
             frames.update({(kind, src, f0, tag), (kind, src, f1, tag)})

@@ -5,7 +5,8 @@
     DIR/manifests/<unit>.parquet  one row per attempted pair of the unit; its presence marks the unit done
     DIR/manifests/compact-*.parquet  many units' rows in one file (`dcorr compact`); lists its units
     DIR/sources/, DIR/sfm/        COLMAP → posed JSON conversions, SfM runs
-    DIR/.tmp/<unit>/              a unit being written (never visible, redone after a crash)
+    DIR/.tmp/<unit>~<attempt>/    a unit being written (never visible, redone after a crash); one folder per
+                                  attempt, so a retried or orphaned attempt never writes into another's
     DIR/.lock                     held (fcntl) by the one build writing into DIR
 
 A unit is `<source id>-u<chunk>` (source id `s003-visp_cube`), a pair key `<source id>-<i>-<j>`;
@@ -92,12 +93,12 @@ class Layout:
     tmp = property(lambda self: self.root / TMP)
     lock = property(lambda self: self.root / LOCK)
 
-    def unit_tmp(self, unit: str) -> Path:
-        return self.tmp / unit
+    def unit_tmp(self, unit: str, attempt: str = "") -> Path:
+        return self.tmp / (f"{unit}~{attempt}" if attempt else unit)
 
-    def shard_pattern(self, unit: str) -> str:
+    def shard_pattern(self, unit: str, attempt: str = "") -> str:
         """webdataset ShardWriter pattern of a unit's tars, inside its temp folder."""
-        return str(self.unit_tmp(unit) / f"{unit}-%03d.tar")
+        return str(self.unit_tmp(unit, attempt) / f"{unit}-%03d.tar")
 
     def shard(self, name: str) -> Path:
         return self.shards / name
@@ -105,8 +106,8 @@ class Layout:
     def manifest(self, unit: str) -> Path:
         return self.manifests / f"{unit}.parquet"
 
-    def unit_manifest_tmp(self, unit: str) -> Path:
-        return self.unit_tmp(unit) / f"{unit}.parquet"
+    def unit_manifest_tmp(self, unit: str, attempt: str = "") -> Path:
+        return self.unit_tmp(unit, attempt) / f"{unit}.parquet"
 
     def source_json(self, sid: str, what: str) -> Path:
         return self.sources / f"{sid}.{what}.json"
@@ -150,7 +151,8 @@ def hold(root: Path):
     except BlockingIOError:
         holder = os.pread(fd, 512, 0).decode(errors="replace").strip() or "another process"
         os.close(fd)
-        raise DatasetError(f"{root} is locked by a running build ({holder}); wait for it or use another --out") from None
+        raise DatasetError(f"{root} is locked by a running build ({holder}); wait for it or use another --out") \
+            from None
     os.ftruncate(fd, 0)
     os.pwrite(fd, f"pid {os.getpid()} on {socket.gethostname()} since {time.strftime('%Y-%m-%d %H:%M:%S')}".encode(), 0)
     try:

@@ -170,7 +170,8 @@ class Dataset:
             return d.to_table(columns=columns, filter=filter)
         except (pa.ArrowInvalid, pa.ArrowTypeError, pa.ArrowNotImplementedError, OSError) as e:
             msg = str(e).strip().splitlines()[0][:300]
-            raise DatasetError(f"{self.root}: a manifest does not match dcorr's schema or is unreadable ({msg})") from None
+            why = f"a manifest does not match dcorr's schema or is unreadable ({msg})"
+            raise DatasetError(f"{self.root}: {why}") from None
 
     def shards(self) -> list[str]:
         return [str(p) for p in self.layout.shard_files()]

@@ -52,7 +52,8 @@ def parse(expr: str) -> Selection:
                 raise ValueError(f"--select: count must be ≥ 1, got {n}")
             count, seed = (n, seed) if key == "count" else (count, n)
         else:
-            raise ValueError(f"--select: unknown key {key!r}; known: {', '.join([*SET_FIELDS, *RANGE_FIELDS, 'count', 'seed'])}")
+            known = ", ".join([*SET_FIELDS, *RANGE_FIELDS, "count", "seed"])
+            raise ValueError(f"--select: unknown key {key!r}; known: {known}")
     return Selection(tuple(sets), tuple(ranges), count, seed)
 
 
@@ -102,7 +103,7 @@ def select(roots: list[str | Path], sel: Selection) -> pa.Table:
         tables.append(t.append_column("root", pa.array([str(root.resolve())] * len(t), pa.string())))
     t = pa.concat_tables(tables) if tables else pa.table({})
     if sel.count is not None and len(t) > sel.count:
-        ids = [f"{r}/{k}" for r, k in zip(t["root"].to_pylist(), t["pair_key"].to_pylist())]
+        ids = [f"{r}/{k}" for r, k in zip(t["root"].to_pylist(), t["pair_key"].to_pylist(), strict=False)]
         order = np.argsort(_rank(ids, sel.seed), kind="stable")[:sel.count]
         t = t.take(pa.array(np.sort(order)))
     return t
@@ -112,7 +113,7 @@ def write_subset(roots, sel: Selection, out: Path, expr: str = "") -> dict:
     """A subset file: the selection, and per shard path the keys to read."""
     t = select(roots, sel)
     by_shard: dict[str, list[str]] = {}
-    for root, shard, key in zip(t["root"].to_pylist(), t["shard"].to_pylist(), t["pair_key"].to_pylist()):
+    for root, shard, key in zip(t["root"].to_pylist(), t["shard"].to_pylist(), t["pair_key"].to_pylist(), strict=False):
         by_shard.setdefault(str(Layout(Path(root)).shard(shard)), []).append(key)
     doc = {"format": "dcorr-subset/1", "expr": expr, "selection": asdict(sel), "datasets": [str(r) for r in roots],
            "pairs": len(t), "shards": {k: sorted(v) for k, v in sorted(by_shard.items())}}

@@ -67,7 +67,7 @@ def _binned(t: pa.Table, by: list[str]) -> pa.Table:
         return t
     v = t["overlap"].to_numpy(zero_copy_only=False).astype(float)
     lo = np.floor(np.nan_to_num(v, nan=-1) / OVERLAP_BIN) * OVERLAP_BIN
-    labels = [f"{a:.1f}-{a + OVERLAP_BIN:.1f}" if np.isfinite(x) else "-" for a, x in zip(lo, v)]
+    labels = [f"{a:.1f}-{a + OVERLAP_BIN:.1f}" if np.isfinite(x) else "-" for a, x in zip(lo, v, strict=False)]
     return t.set_column(t.schema.get_field_index("overlap"), "overlap", pa.array(labels, pa.string()))
 
 
@@ -81,8 +81,10 @@ def _dist(t: pa.Table, col: str, keys: list[str], hist: bool) -> dict[tuple, dic
             (col, "tdigest", pc.TDigestOptions(q=list(QUANTILES)))]
     g = valid.group_by(keys, use_threads=True).aggregate(aggs) if keys else None
     rows = g.to_pylist() if g is not None else [{
-        f"{col}_count": len(valid), f"{col}_mean": pc.mean(valid[col]).as_py(), f"{col}_min": pc.min(valid[col]).as_py(),
-        f"{col}_max": pc.max(valid[col]).as_py(), f"{col}_tdigest": pc.tdigest(valid[col], q=list(QUANTILES)).to_pylist()}]
+        f"{col}_count": len(valid), f"{col}_mean": pc.mean(valid[col]).as_py(),
+        f"{col}_min": pc.min(valid[col]).as_py(),
+        f"{col}_max": pc.max(valid[col]).as_py(), f"{col}_tdigest": pc.tdigest(valid[col],
+                                                                               q=list(QUANTILES)).to_pylist()}]
     out = {}
     for r in rows:
         q = r[f"{col}_tdigest"]
@@ -146,7 +148,8 @@ def _group_stats(tab: pa.Table, keys: list[str]) -> dict[tuple, dict]:
     out: dict[tuple, dict] = {}
     for r in att:
         k = tuple(r[c] for c in keys)
-        out[k] = {"key": dict(zip(keys, k)), "pairs_attempted": r["status_count"], "pairs_ok": 0, "skipped": {},
+        out[k] = {"key": dict(zip(keys, k, strict=False)), "pairs_attempted": r["status_count"], "pairs_ok": 0,
+                  "skipped": {},
                   "gate": {}, "correspondences": 0, "n_putative": None, "n_kept": None, "outlier_ratio_est": None,
                   "outlier_ratio_gt": None, "kept_precision_gt": None, "kept_recall_gt": None, "share_over_90": None}
     for r in _counts(tab, keys, "status"):
@@ -167,7 +170,8 @@ def _ok_stats(ok: pa.Table, keys: list[str], out: dict) -> None:
             else [{"n_putative_sum": pc.sum(ok["n_putative"]).as_py()}])
     for r in sums:
         out[tuple(r[c] for c in keys)]["correspondences"] = r["n_putative_sum"]
-    for col, hist in (("n_putative", False), ("n_kept", False), ("outlier_ratio_est", True), ("outlier_ratio_gt", True)):
+    for col, hist in (("n_putative", False), ("n_kept", False), ("outlier_ratio_est", True), ("outlier_ratio_gt",
+                                                                                              True)):
         for k, d in _dist(ok, col, keys, hist).items():
             out[k][col] = d
     for k, d in _means(ok, ["kept_precision_gt", "kept_recall_gt"], keys).items():
@@ -230,11 +234,12 @@ def plot(tab: pa.Table, path: Path) -> None:
     label = lambda d, m: f"{Path(d).name}: {m}" if multi else m  # noqa: E731
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(13, 4.8))
     ratio = pc.coalesce(ok["outlier_ratio_gt"], ok["outlier_ratio_est"]).to_numpy(zero_copy_only=False).astype(float)
-    groups = [label(d, m) for d, m in zip(ok["dataset"].to_pylist(), ok["matcher"].to_pylist())]
+    groups = [label(d, m) for d, m in zip(ok["dataset"].to_pylist(), ok["matcher"].to_pylist(), strict=False)]
     for g in sorted(set(groups)):
         sel = np.array([x == g for x in groups]) & np.isfinite(ratio)
         if sel.any():
-            a1.hist(ratio[sel], bins=np.linspace(0, 1, 21), alpha=0.55, label=f"{g} (n={sel.sum()}, mean {ratio[sel].mean():.2f})")
+            a1.hist(ratio[sel], bins=np.linspace(0, 1, 21), alpha=0.55,
+                    label=f"{g} (n={sel.sum()}, mean {ratio[sel].mean():.2f})")
     a1.set_xlabel("outlier ratio (GT where known, else RANSAC estimate)")
     a1.set_ylabel("pairs")
     a1.legend(fontsize=8)
@@ -244,7 +249,8 @@ def plot(tab: pa.Table, path: Path) -> None:
     statuses = sorted({r["status"] for r in rows})
     bottom = np.zeros(len(names))
     for s in statuses:
-        v = np.array([sum(r["pair_key_count"] for r in rows if label(r["dataset"], r["matcher"]) == n and r["status"] == s)
+        v = np.array([sum(r["pair_key_count"] for r in rows if label(r["dataset"],
+                                                                     r["matcher"]) == n and r["status"] == s)
                       for n in names])
         a2.barh(names, v, left=bottom, label=s)
         bottom += v

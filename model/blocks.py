@@ -126,7 +126,9 @@ class FlowAttention(nn.Module):
     def forward(self, x: torch.Tensor, kv: torch.Tensor) -> torch.Tensor:
         B, L, C = x.shape
         S = kv.shape[1]
-        split = lambda t, n: t.view(B, n, self.h, C // self.h).transpose(1, 2)  # (B, h, n, d)
+        def split(t, n):  # (B, n, C) → (B, h, n, d)
+            return t.view(B, n, self.h, C // self.h).transpose(1, 2)
+
         q, k, v = torch.sigmoid(split(self.q(x), L)), torch.sigmoid(split(self.k(kv), S)), split(self.v(kv), S)
         e = self.eps
         incoming = 1.0 / torch.einsum("bhld,bhd->bhl", q + e, k.sum(2) + e)

@@ -70,7 +70,8 @@ def expand_shards(patterns) -> list[str]:
             urls += list(wds.shardlists.expand_urls(p))
         elif os.path.isdir(p):
             found = Dataset(p).shards() if (Path(p) / "dataset.json").exists() else []
-            urls += found or sorted(glob.glob(os.path.join(p, "shards", "*.tar")) or glob.glob(os.path.join(p, "*.tar")))
+            urls += found or sorted(glob.glob(os.path.join(p, "shards", "*.tar")) or glob.glob(os.path.join(p,
+                                                                                                            "*.tar")))
         else:
             hits = sorted(glob.glob(p))
             if not hits:

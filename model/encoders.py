@@ -77,7 +77,7 @@ class CorrFormer(nn.Module):
             for blk in self.self_blocks:
                 t = blk(t)
             return from_tokens(t[:B] + t[B:]), []
-        for sa, ca in zip(self.self_blocks, self.cross_blocks):
+        for sa, ca in zip(self.self_blocks, self.cross_blocks, strict=False):
             g, h = sa(g), sa(h)
             g, h = ca(g, h), ca(h, g)
         return from_tokens(g + h), []

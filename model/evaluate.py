@@ -61,7 +61,8 @@ def evaluate_model(model: Pruner, loader_conf: LoaderConf, device: torch.device)
         by_source[p["source"]].append(p)
 
     def summary(ps):
-        return summarise([p["err_dlt"] for p in ps], [p["err_ransac"] for p in ps], [(p["p"], p["r"], p["f"]) for p in ps])
+        return summarise([p["err_dlt"] for p in ps], [p["err_ransac"] for p in ps], [(p["p"], p["r"],
+                                                                                      p["f"]) for p in ps])
 
     return {"per_source": {s: summary(ps) for s, ps in sorted(by_source.items())}, "overall": summary(pairs),
             "pairs": sorted(pairs, key=lambda p: p["key"]), "skipped": dict(pipe.dcorr_transform.skips),
@@ -86,7 +87,8 @@ def _overlap_note(ov: Overlap) -> str | None:
     return ov.problem()
 
 
-COLUMNS = ["n_pairs", "auc5", "auc10", "auc20", "auc5_ransac", "auc10_ransac", "auc20_ransac", "precision", "recall", "f1"]
+COLUMNS = ["n_pairs", "auc5", "auc10", "auc20", "auc5_ransac", "auc10_ransac", "auc20_ransac", "precision", "recall",
+           "f1"]
 
 
 def render(rep: dict, checkpoint) -> None:

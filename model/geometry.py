@@ -30,7 +30,9 @@ def sym_epipolar(x: torch.Tensor, E: torch.Tensor) -> torch.Tensor:
     Ep1 = p1 @ E.transpose(1, 2)  # rows: E p1
     Etp2 = p2 @ E  # rows: Eᵀ p2
     num = (p2 * Ep1).sum(-1) ** 2
-    return num * (1.0 / (Ep1[..., 0] ** 2 + Ep1[..., 1] ** 2 + 1e-15) + 1.0 / (Etp2[..., 0] ** 2 + Etp2[..., 1] ** 2 + 1e-15))
+    d1 = Ep1[..., 0] ** 2 + Ep1[..., 1] ** 2 + 1e-15
+    d2 = Etp2[..., 0] ** 2 + Etp2[..., 1] ** 2 + 1e-15
+    return num * (1.0 / d1 + 1.0 / d2)
 
 
 def gather_points(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:

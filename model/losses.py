@@ -19,7 +19,7 @@ def classification_loss(logits: list[torch.Tensor], indices: list[torch.Tensor],
     re-weighted by max(#neg / #pos, 1) per sample (counts floored at 1).
     """
     total = gt_dist.new_zeros(())
-    for logit, idx in zip(logits, indices):
+    for logit, idx in zip(logits, indices, strict=False):
         d = torch.gather(gt_dist, 1, idx)
         pos = (d < th).to(logit.dtype)
         with torch.no_grad():
@@ -31,7 +31,8 @@ def classification_loss(logits: list[torch.Tensor], indices: list[torch.Tensor],
     return total
 
 
-def essential_loss(e_hat: torch.Tensor, virt: torch.Tensor, e_gt: torch.Tensor, clamp: float = ESS_CLAMP) -> torch.Tensor:
+def essential_loss(e_hat: torch.Tensor, virt: torch.Tensor, e_gt: torch.Tensor,
+                   clamp: float = ESS_CLAMP) -> torch.Tensor:
     """Eq. 15, averaged over the virtual correspondences p ↔ p′ (B, V, 4), each clamped at `clamp`:
 
         (p′ᵀ Ê p)² / ((E p)₁² + (E p)₂² + (Eᵀ p′)₁² + (Eᵀ p′)₂²)
@@ -71,5 +72,6 @@ def corrmae_loss(pred_a: torch.Tensor, pred_b: torch.Tensor, gt: torch.Tensor, l
     """
     rec_a = ((pred_a - gt[..., :2]) ** 2).sum(-1).mean()
     rec_b = ((pred_b - gt[..., 2:]) ** 2).sum(-1).mean()
-    dist = (torch.cdist(pred_a, pred_a) - torch.cdist(pred_b, pred_b)).abs().mean() if use_dist else pred_a.new_zeros(())
+    dist = (torch.cdist(pred_a, pred_a) - torch.cdist(pred_b,
+                                                      pred_b)).abs().mean() if use_dist else pred_a.new_zeros(())
     return {"loss": rec_a + rec_b + lam * dist, "rec_a": rec_a, "rec_b": rec_b, "dist": dist}

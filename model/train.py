@@ -157,7 +157,8 @@ class _Run:
 
     def train_step(self, batch: dict) -> dict:
         self.seen_urls.update(batch.pop("url"))
-        batch = {k: v.to(self.device, non_blocking=True) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
+        batch = {k: v.to(self.device, non_blocking=True) if isinstance(v, torch.Tensor) else v for k,
+                 v in batch.items()}
         self.model.train()
         with self.amp:
             loss, parts = _step_loss(self.net, batch, self.conf, self.step)

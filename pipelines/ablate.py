@@ -80,7 +80,8 @@ def _build(out: Path, sources, matcher: str, filt: str, conf: AblateConf, seed: 
     from .spec import make_conf
 
     bconf = make_conf(sources, matcher=matcher, filter=filt, max_pairs=_max_pairs(conf), seed=seed)
-    main(bconf, out, quiet=quiet, execution=ExecConf(workers=conf.workers, device=conf.device))  # reuses a finished build
+    main(bconf, out, quiet=quiet, execution=ExecConf(workers=conf.workers,
+                                                     device=conf.device))  # reuses a finished build
     return out
 
 

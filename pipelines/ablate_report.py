@@ -71,7 +71,8 @@ def tail_loss(run: Path, frac: float = 0.1) -> dict:
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     tail = rows[-max(1, int(len(rows) * frac)):]
     rec = [r["rec_a"] + r["rec_b"] for r in tail if "rec_a" in r]
-    return {"pretrain_loss": float(np.mean([r["loss"] for r in tail])), "pretrain_rec": float(np.mean(rec)) if rec else None}
+    return {"pretrain_loss": float(np.mean([r["loss"] for r in tail])),
+            "pretrain_rec": float(np.mean(rec)) if rec else None}
 
 
 def _errors(cells: list[dict], key: str = "err_dlt") -> tuple[list[str], np.ndarray]:
@@ -132,10 +133,12 @@ def _interval(r: dict, name: str) -> str:
 
 def markdown(rows: list[dict]) -> str:
     head = ("| pre-training input | input outlier % (GT / epipolar) | putative outlier % (GT / epipolar) | seeds "
-            "| AUC@5° | AUC@10° | AUC@20° | AUC@5° (RANSAC) | F1 | Δ AUC@5° vs none [95 %] | Δ AUC@5° vs GT inliers [95 %] |")
+            "| AUC@5° | AUC@10° | AUC@20° | AUC@5° (RANSAC) | F1 | Δ AUC@5° vs none [95 %] "
+            "| Δ AUC@5° vs GT inliers [95 %] |")
     lines = [head, "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
-        name = {BASELINE: "no pre-training", GT_REFERENCE: "GT inliers (sift-nn putatives)"}.get(r["setting"], r["setting"])
+        name = {BASELINE: "no pre-training", GT_REFERENCE: "GT inliers (sift-nn putatives)"}.get(r["setting"],
+                                                                                                 r["setting"])
         lines.append(f"| {name} | {_pct(r.get('input_outlier_gt'))} / {_pct(r.get('input_outlier_epi'))} "
                      f"| {_pct(r.get('putative_outlier_gt'))} / {_pct(r.get('putative_outlier_epi'))} | {r['seeds']} "
                      f"| {_pct(r['auc5'])} | {_pct(r['auc10'])} | {_pct(r['auc20'])} | {_pct(r['auc5_ransac'])} "
@@ -179,7 +182,7 @@ def plot(path: Path, rows: list[dict]) -> None:
             ax.fill_between(xs, lo, hi, color=line.get_color(), alpha=0.15, label="95 % interval (paired, vs none)")
         if base is not None:
             ax.axhline(100 * base[key], ls=":", c=line.get_color(), label=f"no pre-training ({label})")
-        for x, y in zip(xs, ys):
+        for x, y in zip(xs, ys, strict=False):
             ax.annotate(f"{y:.1f}", (x, y), textcoords="offset points", xytext=(0, 6), fontsize=7, ha="center")
     for k, r in enumerate(pts):  # alternate label heights: nearby outlier levels would overlap
         ax.annotate(r["setting"], (xs[k], 100 * r["auc5_ransac"]), textcoords="offset points",

@@ -12,8 +12,8 @@ import shutil
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
-from dcorr.datagen.filters import FILTERS, FilterConf
-from dcorr.datagen.matchers import LEARNED, MatcherConf, resolve
+from dcorr.datagen.filters import FILTERS
+from dcorr.datagen.matchers import LEARNED, resolve
 from dcorr.datagen.importers import ImporterError
 from dcorr.datagen.pairs import PairConf, PairError, by_second, cap, chunk_pairs, select_pairs
 from dcorr.datagen.sources import SourceSpec, discover, probe, source_id
@@ -34,10 +34,12 @@ class BuildConf:
     pairs: PairConf = field(default_factory=PairConf)
     unit_pairs: int = field(default=128, metadata={"flag": "unit-pairs", "min": 1,
                                                    "help": "pairs per work unit (unit → one manifest + shard(s))"})
-    domain: str = field(default="", metadata={"flag": "domain", "help": "tag recorded in the manifest (stats --by domain)"})
+    domain: str = field(default="", metadata={"flag": "domain",
+                                              "help": "tag recorded in the manifest (stats --by domain)"})
     sfm: bool = field(default=False, metadata={"flag": "sfm", "help":
                       "run pycolmap SfM on image folders / sampled video frames and use it as GT"})
-    sfm_stride: int = field(default=10, metadata={"flag": "sfm-stride", "min": 1, "help": "--sfm on videos: every Nth frame"})
+    sfm_stride: int = field(default=10, metadata={"flag": "sfm-stride", "min": 1,
+                                                  "help": "--sfm on videos: every Nth frame"})
     weight: float = field(default=1.0, metadata={"flag": "weight", "min": 0.0, "cli": False, "help":
                           "mixtures: relative sampling weight of this part's pairs in the loader (spec files)"})
 
@@ -57,11 +59,12 @@ class ExecConf:
     batch: int = field(default=8, metadata={"flag": "batch", "min": 1, "spec": False,
                                             "help": "learned matchers on CUDA: pairs per forward pass"})
     executor: str = field(default="local", metadata={"flag": "executor", "choices": ("local", "ray"), "spec": False,
-                          "help": "local (process pool) | ray (one task per unit; --out must be storage every node sees)"})
+                          "help": "local (process pool) | ray (a task per unit; --out on storage every node sees)"})
     ray_address: str | None = field(default=None, metadata={"flag": "ray-address", "spec": False, "help":
-                                    "--executor ray: auto | HOST:PORT of a running cluster (default: start a local one)"})
-    gpus_per_task: float | None = field(default=None, metadata={"flag": "gpus-per-task", "min": 0.0, "spec": False, "help":
-                                        "--executor ray: GPU share per unit (default 1 for learned matchers with CUDA)"})
+                                    "--executor ray: auto | HOST:PORT of a running cluster (default: a local one)"})
+    gpus_per_task: float | None = field(default=None, metadata={"flag": "gpus-per-task", "min": 0.0, "spec": False,
+                                                                "help":
+                                        "--executor ray: GPU share per unit (default 1: learned matchers, CUDA)"})
 
     @property
     def runtime(self):
@@ -282,7 +285,7 @@ def main(conf: BuildConf | Mixture, out: Path, workers: int | None = None, overw
 def _tasks(parts, part_specs, out: Path, quiet: bool) -> tuple[list, dict]:
     done = Dataset(out).done_units() if Layout(out).manifests.is_dir() else set()
     tasks, weights, first = [], {}, 0
-    for part, specs in zip(parts, part_specs):
+    for part, specs in zip(parts, part_specs, strict=False):
         units, failed = plan(part, out, first, quiet, specs)
         first += len(specs)
         for unit, status, error in failed:
@@ -310,7 +313,8 @@ def _build(conf, parts, part_specs, out: Path, ex: ExecConf, quiet: bool) -> dic
                 distribute.run_local(tasks, str(out), _workers(parts, ex, len(tasks)), advance, ex.runtime)
     except KeyboardInterrupt:
         n = len(Dataset(out).done_units()) if lay.manifests.is_dir() else 0
-        raise distribute.Interrupted(f"interrupted: {n} units committed in {out}; re-run the same command to resume")
+        raise distribute.Interrupted(
+            f"interrupted: {n} units committed in {out}; re-run the same command to resume") from None
     shutil.rmtree(lay.tmp, ignore_errors=True)
     from dcorr.manifests.compact import compact
 

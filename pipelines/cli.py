@@ -70,7 +70,8 @@ def _build_signature() -> inspect.Signature:
         P("out", P.KEYWORD_ONLY, annotation=Annotated[Path, typer.Option("--out", "-o", help="dataset folder (an empty "
           "folder, a new one, or a dcorr dataset to resume)")]),
         P("source", P.KEYWORD_ONLY, default=None, annotation=Annotated[Optional[list[str]], typer.Option(
-            "--source", "-s", help="video file, folder, glob, posed JSON, colmap:MODEL[@IMAGES] or synthetic:NAME[@SCENE] "
+            "--source", "-s",
+            help="video file, folder, glob, posed JSON, colmap:MODEL[@IMAGES] or synthetic:NAME[@SCENE] "
             f"(repeatable; none: {DEFAULT_SOURCE})")]),
         P("spec", P.KEYWORD_ONLY, default=None, annotation=Annotated[Optional[Path], typer.Option(
             help="TOML mixture: several sources, each with domain and options")]),
@@ -109,7 +110,8 @@ def verify(root: Annotated[Path, typer.Argument(help="dataset folder")],
 @app.command()
 def stats(
     roots: Annotated[list[Path], typer.Argument(help="dataset folder(s)")],
-    by: Annotated[str, typer.Option(help="comma-separated manifest columns, e.g. matcher,source,gate,overlap")] = "matcher",
+    by: Annotated[str,
+                  typer.Option(help="comma-separated manifest columns, e.g. matcher,source,gate,overlap")] = "matcher",
     as_json: Annotated[bool, typer.Option("--json", help="print JSON (stable keys, 4 decimals)")] = False,
     plot: Annotated[Optional[Path], typer.Option(help="write a PNG of outlier-ratio histograms")] = None,
 ):
@@ -146,7 +148,7 @@ def _list(root: Path, sort, status, limit) -> None:
 
 def _said(res: dict) -> str:
     c = res["counts"]
-    gt = "" if "outlier_gt" not in c else (f", GT outliers {100 * c['outlier_gt']:.1f} %" if c["outlier_gt"] is not None else "")
+    gt = f", GT outliers {100 * c['outlier_gt']:.1f} %" if c.get("outlier_gt") is not None else ""
     canvas = "" if res["images_found"] else "; source images not found: drawn on blank canvases"
     return (f"{res['path']}: {res['size'][0]}×{res['size'][1]}, {c['putative']} putative, {c['kept']} kept{gt}; "
             f"drawn {res['n_drawn']} ({'true/false under GT' if res['mode'] == 'gt' else 'kept/rejected'}){canvas}")
@@ -156,13 +158,17 @@ def _said(res: dict) -> str:
 def show(
     root: Annotated[Path, typer.Argument(help="dataset folder")],
     key: Annotated[Optional[str], typer.Argument(help="pair key; none: list keys")] = None,
-    out: Annotated[Optional[Path], typer.Option(help="PNG to write (default KEY.png); a folder with --worst/--best")] = None,
+    out: Annotated[Optional[Path],
+                   typer.Option(help="PNG to write (default KEY.png); a folder with --worst/--best")] = None,
     kept_only: Annotated[bool, typer.Option(help="draw the kept matches only (coloured by truth under GT)")] = False,
     max_lines: Annotated[int, typer.Option(min=1, help="draw at most this many matches (seeded sample)")] = 400,
     seed: Annotated[int, typer.Option(min=0)] = 0,
-    worst: Annotated[Optional[int], typer.Option(min=1, help="draw the N pairs with the highest GT outlier ratio")] = None,
-    best: Annotated[Optional[int], typer.Option(min=1, help="draw the N pairs with the lowest GT outlier ratio")] = None,
-    sort: Annotated[Optional[str], typer.Option(help="listing: sort by outlier_gt | outlier_est | n_putative | n_kept")] = None,
+    worst: Annotated[Optional[int], typer.Option(min=1,
+                                                 help="draw the N pairs with the highest GT outlier ratio")] = None,
+    best: Annotated[Optional[int], typer.Option(min=1,
+                                                help="draw the N pairs with the lowest GT outlier ratio")] = None,
+    sort: Annotated[Optional[str],
+                    typer.Option(help="listing: sort by outlier_gt | outlier_est | n_putative | n_kept")] = None,
     status: Annotated[Optional[str], typer.Option(help="listing: only this status (ok, static, …)")] = None,
     limit: Annotated[int, typer.Option(min=1, help="listing: rows shown")] = 50,
 ):
@@ -219,9 +225,10 @@ def select_cmd(
     except (ValueError, FileNotFoundError) as e:
         fail(str(e))
     by: dict = {}
-    for d, m in zip(t["domain"].to_pylist(), t["matcher"].to_pylist()):
+    for d, m in zip(t["domain"].to_pylist(), t["matcher"].to_pylist(), strict=False):
         by[(d, m)] = by.get((d, m), 0) + 1
-    typer.echo(json.dumps({"pairs": len(t), "by_domain_matcher": {f"{d or '-'}/{m}": n for (d, m), n in sorted(by.items())},
+    typer.echo(json.dumps({"pairs": len(t), "by_domain_matcher": {f"{d or '-'}/{m}": n for (d, m),
+                                                                  n in sorted(by.items())},
                            "first_keys": t["pair_key"].to_pylist()[:show_keys] if len(t) else []}))
 
 

@@ -13,7 +13,8 @@ from .app import app, fail
 Shards = Annotated[list[str], typer.Option("--shards", help="dataset folders, shard paths, globs, or pipe:/URLs "
                                                            "(typed here only; never read from files) (repeatable)")]
 Preset = Annotated[str, typer.Option(help="default | tiny (2 CPU cores, minutes) | paper (§4 of the paper)")]
-Select = Annotated[Optional[str], typer.Option("--select", help="subset over the manifests of --shards dataset folders, "
+Select = Annotated[Optional[str], typer.Option("--select",
+                                               help="subset over the manifests of --shards dataset folders, "
                                                "e.g. 'domain=indoor;outlier_gt=:0.9;count=1000;seed=0'")]
 Subset = Annotated[Optional[Path], typer.Option("--subset", help="a subset file written by `dcorr select`")]
 Opt = Optional  # every override defaults to None: the preset's value
@@ -66,24 +67,30 @@ def pretrain(
     shards: Shards,
     out: Annotated[Path, typer.Option(help="run folder")],
     preset: Preset = "default",
-    pretrain_on: Annotated[str, typer.Option(help="kept (the filter's set) | gt (GT-true putatives: CorrMAE†) | all")] = "kept",
+    pretrain_on: Annotated[str,
+                           typer.Option(help="kept (the filter's set) | gt (GT-true: CorrMAE†) | all")] = "kept",
     encoder: Annotated[Opt[str], typer.Option(help="corrformer-small | corrformer-base | clnet")] = None,
-    interaction: Annotated[Opt[str], typer.Option(help="CorrFormer: shared (Eq. 9) | cross (the paper's row (d))")] = None,
+    interaction: Annotated[Opt[str],
+                           typer.Option(help="CorrFormer: shared (Eq. 9) | cross (the paper's row (d))")] = None,
     channels: Annotated[Opt[int], typer.Option(min=4)] = None,
     steps: Annotated[Opt[int], typer.Option(min=1)] = None,
     batch: Annotated[Opt[int], typer.Option(min=1)] = None,
     lr: Annotated[Opt[float], typer.Option(min=0.0)] = None,
     warmup: Annotated[Opt[int], typer.Option(min=1, help="warm-up steps (preset: 10 % of --steps)")] = None,
-    num_kept: Annotated[Opt[int], typer.Option(min=9, help="M: most correspondences per sample (never repeated)")] = None,
+    num_kept: Annotated[Opt[int], typer.Option(min=9,
+                                               help="M: most correspondences per sample (never repeated)")] = None,
     min_kept: Annotated[Opt[int], typer.Option(min=9, help="skip pairs with fewer chosen correspondences")] = None,
     mask_ratio: Annotated[Opt[float], typer.Option(min=0.05, max=0.95, help="paper: 0.6")] = None,
     block_mask: Annotated[Opt[bool], typer.Option("--block-mask/--random-mask", help="ablation: block masking")] = None,
-    dist_loss: Annotated[Opt[bool], typer.Option("--dist-loss/--no-dist-loss", help="keypoint distribution loss")] = None,
+    dist_loss: Annotated[Opt[bool], typer.Option("--dist-loss/--no-dist-loss",
+                                                 help="keypoint distribution loss")] = None,
     shuffle_prompts: Annotated[Opt[bool], typer.Option("--shuffle-prompts/--true-prompts", help="ablation")] = None,
-    prompt_noise: Annotated[Opt[bool], typer.Option("--prompt-noise/--no-prompt-noise", help="random keypoints in prompts")] = None,
+    prompt_noise: Annotated[Opt[bool], typer.Option("--prompt-noise/--no-prompt-noise",
+                                                    help="random keypoints in prompts")] = None,
     workers: Annotated[Opt[int], typer.Option(min=0, help="loader processes")] = None,
     epoch_batches: Annotated[Opt[int], typer.Option(min=1, help="batches per epoch (resampled shards)")] = None,
-    resample: Annotated[Opt[bool], typer.Option("--resample/--no-resample", help="draw shards with replacement")] = None,
+    resample: Annotated[Opt[bool], typer.Option("--resample/--no-resample",
+                                                help="draw shards with replacement")] = None,
     save_every: Annotated[Opt[int], typer.Option(min=1)] = None,
     seed: Annotated[int, typer.Option(min=0)] = 0,
     device: Annotated[str, typer.Option(help="auto | cpu | cuda")] = "auto",
@@ -109,7 +116,8 @@ def finetune(
     shards: Shards,
     out: Annotated[Path, typer.Option(help="run folder")],
     preset: Preset = "default",
-    init: Annotated[Opt[Path], typer.Option(help="CorrMAE checkpoint (its encoder, channels, interaction are used)")] = None,
+    init: Annotated[Opt[Path],
+                    typer.Option(help="CorrMAE checkpoint (its encoder, channels, interaction are used)")] = None,
     partial_init: Annotated[bool, typer.Option(help="accept an --init that fills only part of the encoder")] = False,
     encoder: Annotated[Opt[str], typer.Option()] = None,
     interaction: Annotated[Opt[str], typer.Option(help="CorrFormer: shared (Eq. 9) | cross")] = None,

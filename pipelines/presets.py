@@ -53,7 +53,8 @@ def pretrain_conf(name: str, out: str, shards, **given) -> TrainConf:
     steps = _pick(p, given, "steps", "pretrain_steps")
     mae = CorrMAEConf(encoder=_pick(p, given, "encoder"), channels=_pick(p, given, "channels"),
                       interaction=_pick(p, given, "interaction"),
-                      **{k: given[k] for k in ("mask_ratio", "block_mask", "use_dist", "shuffle_prompts", "prompt_noise")
+                      **{k: given[k] for k in ("mask_ratio", "block_mask", "use_dist", "shuffle_prompts",
+                                               "prompt_noise")
                          if given.get(k) is not None})
     loader = LoaderConf(shards=tuple(shards), mode="pretrain", num_kept=_pick(p, given, "num_kept"),
                         min_kept=_pick(p, given, "min_kept"), batch=_pick(p, given, "batch", "pretrain_batch"),
@@ -96,7 +97,8 @@ def finetune_conf(name: str, out: str, shards, **given) -> TrainConf:
     return TrainConf(kind="finetune", out=str(out), pruner=PrunerConf(**arch), loader=loader,
                      steps=_pick(p, given, "steps", "finetune_steps"), lr=_pick(p, given, "lr"),
                      init=str(init) if init else None, partial_init=bool(given.get("partial_init")),
-                     ess_beta=0.5 if given.get("ess_beta") is None else given["ess_beta"], preset=name, **_train_extras(given))
+                     ess_beta=0.5 if given.get("ess_beta") is None else given["ess_beta"], preset=name,
+                     **_train_extras(given))
 
 
 def with_data(conf: TrainConf, shards, subset: str | None = None) -> TrainConf:

@@ -86,7 +86,7 @@ def test_same_seed_gives_byte_identical_shards(built, plane_video, tmp_path):
     a = sorted((built / "shards").glob("*.tar"))
     b = sorted((again / "shards").glob("*.tar"))
     assert [p.name for p in a] == [p.name for p in b]
-    for x, y in zip(a, b):
+    for x, y in zip(a, b, strict=False):
         assert x.read_bytes() == y.read_bytes(), f"{x.name} differs between runs"
 
 

@@ -80,7 +80,8 @@ def test_subset_file_cannot_run_shell_commands(small, tmp_path):
 
 def test_a_typed_pipe_url_is_the_users_choice(small, tmp_path):
     real = next((small / "shards").glob("*.tar"))
-    dcorr("pretrain", "--shards", f"pipe:cat {real}", "--out", str(tmp_path / "run"), "--preset", "tiny", "--steps", "2",
+    dcorr("pretrain", "--shards", f"pipe:cat {real}", "--out", str(tmp_path / "run"), "--preset", "tiny", "--steps",
+          "2",
           "--resample", "--quiet", "--min-kept", "16")
     assert (tmp_path / "run" / "last.ckpt").exists()
 
@@ -91,7 +92,8 @@ def test_spec_and_posed_paths_cannot_be_pipes(tmp_path):
     spec.write_text(f'[[source]]\npath = "pipe:touch {marker}"\n')
     one_line(dcorr("build", "--spec", str(spec), "--out", str(tmp_path / "o"), check=False), 2, "not a local path")
     posed = tmp_path / "p.json"
-    posed.write_text(json.dumps({"format": "dcorr-posed/1", "frames": [{"image": "a.png", "depth": f"pipe:touch {marker}"},
+    posed.write_text(json.dumps({"format": "dcorr-posed/1", "frames": [{"image": "a.png",
+                                                                        "depth": f"pipe:touch {marker}"},
                                                                          {"image": "b.png"}]}))
     dcorr("build", "--source", str(posed), "--out", str(tmp_path / "o2"), "--quiet")
     (row,) = manifest(tmp_path / "o2")
@@ -107,7 +109,8 @@ def test_hostile_member_names_on_every_reader(small, tmp_path, name):
     assert v.returncode == 1 and f"<member {name!r}> refused" in v.stdout
     assert dcorr("stats", str(ds), "--json").returncode == 0  # manifests only: never opens the tar
     one_line(dcorr("show", str(ds), key, "--out", str(tmp_path / "s.png"), check=False), 2, "not found")
-    p = dcorr("pretrain", "--shards", str(ds), "--out", str(tmp_path / "run"), "--preset", "tiny", "--quiet", check=False)
+    p = dcorr("pretrain", "--shards", str(ds), "--out", str(tmp_path / "run"), "--preset", "tiny", "--quiet",
+              check=False)
     one_line(p, 2, "samples refused")
     assert not (tmp_path.parent / "escaped.corr.npy").exists() and not Path("/tmp/dcorr-abs-escape.corr.npy").exists()
 
@@ -121,7 +124,8 @@ def test_out_overlapping_a_source_is_refused(plane_video, tmp_path):
     clip.write_bytes(plane_video.read_bytes())
     for out in (src, tmp_path, src / "inside"):
         for extra in ([], ["--overwrite"]):
-            one_line(dcorr("build", "--source", str(src), "--out", str(out), *extra, check=False), 2, "overlaps the source")
+            one_line(dcorr("build", "--source", str(src), "--out", str(out), *extra, check=False), 2,
+                     "overlaps the source")
     assert clip.read_bytes() == plane_video.read_bytes()
 
 
@@ -202,7 +206,8 @@ def test_bad_posed_json_is_one_recorded_row(tmp_path, field, value, needle):
     for k in (0, 10):
         img, _ = synthetic.render(sc, synthetic.pose(sc, k, 0), 0, k)
         cv2.imwrite(str(tmp_path / f"{k}.png"), img[..., ::-1])
-        frames.append({"image": f"{k}.png", "K": synthetic.intrinsics(sc).tolist(), "T_cw": synthetic.pose(sc, k, 0).tolist()})
+        frames.append({"image": f"{k}.png", "K": synthetic.intrinsics(sc).tolist(), "T_cw": synthetic.pose(sc, k,
+                                                                                                           0).tolist()})
     doc = {"format": "dcorr-posed/1", "frames": frames, "pairs": [[0, 1]]}
     (doc if field == "fps" else frames[1])[field] = value
     (tmp_path / "bad.json").write_text(json.dumps(doc))
@@ -301,9 +306,12 @@ def test_spec_is_validated(tmp_path, text, needle):
     (["--stride", "0"], "'--stride'"), (["--stride", "-1"], "'--stride'"), (["--gaps", "0"], "gaps: 0 is out of range"),
     (["--gaps", "-10"], "gaps: -10 is out of range"), (["--max-pairs", "0"], "'--max-pairs'"),
     (["--resize", "-100"], "'--resize'"), (["--resize", "1"], "resize: 1 is out of range (0 for off"),
-    (["--num-corr", "0"], "'--num-corr'"), (["--num-corr", "-5"], "'--num-corr'"), (["--shard-maxcount", "0"], "'--shard-maxcount'"),
-    (["--workers", "0"], "'--workers'"), (["--workers", "-2"], "'--workers'"), (["--min-motion", "nan"], "'--min-motion'"),
-    (["--ransac-px", "-1"], "'--ransac-px'"), (["--batch", "0"], "'--batch'"), (["--overlap", "0.7:0.1"], "LO 0.7 is above HI 0.1"),
+    (["--num-corr", "0"], "'--num-corr'"), (["--num-corr", "-5"], "'--num-corr'"), (["--shard-maxcount", "0"],
+                                                                                    "'--shard-maxcount'"),
+    (["--workers", "0"], "'--workers'"), (["--workers", "-2"], "'--workers'"), (["--min-motion", "nan"],
+                                                                                "'--min-motion'"),
+    (["--ransac-px", "-1"], "'--ransac-px'"), (["--batch", "0"], "'--batch'"), (["--overlap", "0.7:0.1"],
+                                                                                "LO 0.7 is above HI 0.1"),
 ])
 def test_numeric_options_are_range_checked(tmp_path, args, needle):
     one_line(dcorr("build", "--out", str(tmp_path / "o"), *args, check=False), 2, needle)
@@ -324,7 +332,8 @@ def test_failed_device_start_leaves_nothing_and_cpu_retry_builds(tmp_path):
     if torch.cuda.is_available():
         pytest.skip("CUDA present: the failing start cannot be provoked")
     out = tmp_path / "o"
-    one_line(dcorr("build", "--out", str(out), "--max-pairs", "2", "--device", "cuda", check=False), 2, "no CUDA device")
+    one_line(dcorr("build", "--out", str(out), "--max-pairs", "2", "--device", "cuda", check=False), 2,
+             "no CUDA device")
     assert not out.exists()
     dcorr("build", "--out", str(out), "--max-pairs", "2", "--device", "cpu", "--quiet")
     dcorr("build", "--out", str(out), "--max-pairs", "2", "--device", "auto", "--batch", "3", "--quiet")  # same build
@@ -377,7 +386,8 @@ def test_checkpoint_that_is_not_plain_tensors_is_refused(small, tmp_path):
     torch.save({"model": {}, "x": argparse.Namespace(a=1)}, evil)  # an arbitrary class: not weights_only loadable
     one_line(dcorr("eval", "--shards", str(small), "--checkpoint", str(evil), check=False), 2,
              "not a plain tensor checkpoint")
-    one_line(dcorr("finetune", "--shards", str(small), "--init", str(evil), "--out", str(tmp_path / "f"), check=False), 2,
+    one_line(dcorr("finetune", "--shards", str(small), "--init", str(evil), "--out", str(tmp_path / "f"),
+                   check=False), 2,
              "not a plain tensor checkpoint")
 
 
@@ -405,8 +415,10 @@ def test_verify_and_stats_on_broken_manifests(small, tmp_path):
 # --- §7 verify checks contents ----------------------------------------------------------------------
 
 def _meta_ok(key: str) -> bytes:
-    return json.dumps({"key": key, "source": "x", "source_kind": "video", "frames": [{"size": [4, 4]}, {"size": [4, 4]}],
-                       "matcher": {}, "filter": {}, "normalisation": {"kind": "image_size"}, "gt": {}, "seed": 0}).encode()
+    frames = [{"size": [4, 4]}, {"size": [4, 4]}]
+    return json.dumps({"key": key, "source": "x", "source_kind": "video", "frames": frames,
+                       "matcher": {}, "filter": {}, "normalisation": {"kind": "image_size"}, "gt": {},
+                       "seed": 0}).encode()
 
 
 @pytest.mark.parametrize("case,needle", [
@@ -465,7 +477,8 @@ def test_kill_9_at_random_points_resumes_exactly(plane_video, tmp_path, trial):
 def test_interrupt_is_one_line_and_resumable(tmp_path, sig):
     out = tmp_path / "o"
     args = ["build", "--out", str(out), "--max-pairs", "40", "--unit-pairs", "2", "--workers", "2", "--quiet"]
-    p = subprocess.Popen([EXE, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    p = subprocess.Popen([EXE, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         start_new_session=True)
     deadline = time.time() + 120
     while time.time() < deadline and len(list((out / "manifests").glob("*.parquet"))) < 2:
         time.sleep(0.05)

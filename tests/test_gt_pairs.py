@@ -169,14 +169,15 @@ def _megadepth_scene(root: Path, scene: str, name: str, frames: list[int]) -> di
         zq = depths[k][np.clip(q[:, 1], 0, sc.height - 1).astype(int), np.clip(q[:, 0], 0, sc.width - 1).astype(int)]
         ok &= np.abs(Xc[:, 2] - zq) < 0.02 * zq
         seen[k] = (np.flatnonzero(ok), q[ok])
-    (sfm / "sparse" / "cameras.txt").write_text(f"1 PINHOLE {sc.width} {sc.height} {K[0, 0]} {K[1, 1]} {K[0, 2]} {K[1, 2]}\n")
+    cam = f"1 PINHOLE {sc.width} {sc.height} {K[0, 0]} {K[1, 1]} {K[0, 2]} {K[1, 2]}\n"
+    (sfm / "sparse" / "cameras.txt").write_text(cam)
     lines, tracks = [], {}
     for iid, k in enumerate(frames, start=1):
         qw, qx, qy, qz = _rot_to_quat(poses[k][:3, :3])
         t = poses[k][:3, 3]
         lines.append(f"{iid} {qw} {qx} {qy} {qz} {t[0]} {t[1]} {t[2]} 1 im{k:03d}.jpg")
         ids, q = seen[k]
-        lines.append(" ".join(f"{u} {v} {pid + 1}" for (u, v), pid in zip(q, ids)))
+        lines.append(" ".join(f"{u} {v} {pid + 1}" for (u, v), pid in zip(q, ids, strict=False)))
         for n, pid in enumerate(ids):
             tracks.setdefault(pid, []).append((iid, n))
     (sfm / "sparse" / "images.txt").write_text("\n".join(lines) + "\n")
@@ -195,7 +196,7 @@ def test_megadepth_import_gives_poses_depth_and_overlap_pairs(tmp_path):
           "--min-covisible", "20")
     doc = json.loads(out.read_text())
     assert len(doc["frames"]) == len(frames) and all(f["depth"].endswith(".h5") for f in doc["frames"])
-    for f, k in zip(doc["frames"], frames):
+    for f, k in zip(doc["frames"], frames, strict=False):
         np.testing.assert_allclose(np.array(f["T_cw"]), truth["A"]["poses"][k], atol=1e-6)
     want = {}
     for a in range(len(frames)):
@@ -204,7 +205,7 @@ def test_megadepth_import_gives_poses_depth_and_overlap_pairs(tmp_path):
             o = len(sa & sb) / max(len(sa), len(sb))
             if len(sa & sb) >= 20 and 0.5 <= o <= 0.85:
                 want[(a, b)] = o
-    got = {tuple(p): o for p, o in zip(doc["pairs"], doc["overlap"])}
+    got = {tuple(p): o for p, o in zip(doc["pairs"], doc["overlap"], strict=False)}
     assert set(got) == set(want) and want
     assert all(got[k] == pytest.approx(v, abs=1e-5) for k, v in want.items())
     ds = tmp_path / "dsA"
@@ -213,7 +214,8 @@ def test_megadepth_import_gives_poses_depth_and_overlap_pairs(tmp_path):
     assert rows and all(r["label_kind"] == "reprojection" and r["gate"] == "gt" for r in rows)
     assert {(r["frame0"], r["frame1"]) for r in manifest(ds)} == set(want)
     assert all(0.05 < r["outlier_ratio_gt"] < 0.99 for r in rows)
-    dcorr("import", "megadepth", str(tmp_path), "--scene", "B", "--out", str(tmp_path / "B.json"), "--min-covisible", "20")
+    dcorr("import", "megadepth", str(tmp_path), "--scene", "B", "--out", str(tmp_path / "B.json"), "--min-covisible",
+          "20")
     assert len(json.loads((tmp_path / "B.json").read_text())["frames"]) == 4
     p = dcorr("import", "megadepth", str(tmp_path), "--scene", "C", "--out", str(tmp_path / "C.json"), check=False)
     assert p.returncode == 2 and "no such scene folder" in p.stderr

@@ -85,7 +85,8 @@ def test_occluded_points_are_outliers_not_inliers():
     err = labels.reprojection_error(np.c_[p1, p2][hidden], K, K, *labels.relative_pose(Ti, Tj), f0.depth, f1.depth)
     labelled = ~np.isnan(err)
     # never an inlier; mostly flagged as occluded (inf) — from view 2 the occluder's depth lifts p2 elsewhere
-    assert labelled.mean() > 0.8 and (err[labelled] > labels.REPROJ_TH_PX).all() and np.isinf(err[labelled]).mean() > 0.9
+    assert labelled.mean() > 0.8 and (err[labelled] > labels.REPROJ_TH_PX).all()
+    assert np.isinf(err[labelled]).mean() > 0.9
 
 
 def test_synthetic_build_gt_matches_homography_on_the_plane_scene(tmp_path):
@@ -191,7 +192,8 @@ def test_bad_geometry_gives_no_label_never_a_wrong_one(tmp_path):
     dcorr("build", "--source", str(tmp_path / "p.json"), "--out", str(out), "--quiet", "--min-matches", "8",
           "--min-motion", "0")
     r = {(x["frame0"], x["frame1"]): x for x in rows(out)}
-    assert r[(0, 1)]["status"] == "ok" and r[(0, 1)]["outlier_ratio_gt"] is None and "not a finite" in r[(0, 1)]["error"]
+    r01 = r[(0, 1)]
+    assert r01["status"] == "ok" and r01["outlier_ratio_gt"] is None and "not a finite" in r01["error"]
     assert r[(0, 2)]["label_kind"] == "epipolar" and "depth size" in r[(0, 2)]["error"]
     assert r[(2, 3)]["status"] == "decode_error" and "missing.png" in r[(2, 3)]["error"]
     (tmp_path / "bad.json").write_text(json.dumps({"format": "dcorr-posed/1", "frames": frames, "pairs": [[0, 9]]}))
@@ -227,7 +229,8 @@ def test_hdf5_dump_round_trips_to_shards(tmp_path):
     dcorr("import", "hdf5", str(path), "--out", str(out))
     from dcorr.model.data import LoaderConf, make_pipeline
 
-    got = list(make_pipeline(LoaderConf(shards=(str(out),), mode="eval", num_corr=0, batch=1, resampled=False, shuffle=0)))
+    got = list(make_pipeline(LoaderConf(shards=(str(out),), mode="eval", num_corr=0, batch=1, resampled=False,
+                                        shuffle=0)))
     assert len(got) == 3
     for b in got:
         k = int(b["key"][0].rsplit("-", 1)[1])

@@ -25,7 +25,8 @@ def _present(matcher: str) -> bool:
         return False
 
 
-needs = {m: pytest.mark.skipif(not _present(m), reason=f"{m} weights not in {W.cache_dir()}: run `dcorr weights install`")
+needs = {m: pytest.mark.skipif(not _present(m),
+                               reason=f"{m} weights not in {W.cache_dir()}: run `dcorr weights install`")
          for m in W.MATCHER_FILES}
 
 

@@ -32,7 +32,7 @@ def test_nearest_neighbours_equal_bfmatcher(two_frames, mode):
         keep = ratio < 0.8
     elif mode == "sift-mutual":
         back = {k.queryIdx: k.trainIdx for k in bf.match(fb.desc, fa.desc)}
-        keep = np.array([back.get(tt) == qq for qq, tt in zip(q, t)])
+        keep = np.array([back.get(tt) == qq for qq, tt in zip(q, t, strict=False)])
     ref = np.c_[fa.kpts[q[keep]], fb.kpts[t[keep]]]
     # float32 BLAS vs OpenCV's loop may flip a near-tie: allow a handful
     assert abs(len(corr) - len(ref)) <= 3

@@ -6,7 +6,6 @@ from collections import Counter
 from pathlib import Path
 
 import numpy as np
-import pyarrow.compute as pc
 import pyarrow.dataset as ds
 import pytest
 
@@ -86,7 +85,8 @@ def test_bad_spec_is_a_clear_error(tmp_path):
 
 def test_select_matches_a_direct_computation_and_nests(mixture):
     t = ds.dataset(str(mixture / "manifests")).to_table().to_pylist()
-    want = {r["pair_key"] for r in t if r["status"] == "ok" and r["domain"] == "planar" and r["outlier_ratio_gt"] <= 0.6}
+    want = {r["pair_key"] for r in t
+            if r["status"] == "ok" and r["domain"] == "planar" and r["outlier_ratio_gt"] <= 0.6}
     got = select([mixture], parse("domain=planar; outlier_gt=:0.6"))
     assert set(got["pair_key"].to_pylist()) == want and want
     small = set(select([mixture], parse("count=4;seed=7"))["pair_key"].to_pylist())
@@ -115,7 +115,7 @@ def test_mixture_weights_set_the_resampled_draw(mixture):
     urls = expand_shards([str(mixture)])
     w = shard_weights(urls)
     ok = Counter(r["shard"] for r in rows(mixture) if r["status"] == "ok")
-    for u, wi in zip(urls, w):
+    for u, wi in zip(urls, w, strict=False):
         name = Path(u).name
         assert wi == ok[name] * (3.0 if name.startswith("s001") else 1.0)
 
@@ -168,7 +168,8 @@ def test_paired_bootstrap_interval():
     better = paired_interval(np.maximum(b - 2.0, 0), b)  # every error 2° smaller: a real, resolvable gain
     from dcorr.model.metrics import pose_auc
 
-    assert better[0] == pytest.approx(pose_auc(np.maximum(b - 2, 0).ravel(), (5.0,))[0] - pose_auc(b.ravel(), (5.0,))[0])
+    assert better[0] == pytest.approx(pose_auc(np.maximum(b - 2, 0).ravel(), (5.0,))[0] - pose_auc(b.ravel(), (5.0,
+                                                                                                               ))[0])
     assert 0 < better[1] <= better[0] <= better[2]
     noise = paired_interval(rng.permutation(b.ravel()).reshape(b.shape), b)  # same distribution, shuffled
     assert noise[1] < 0 < noise[2]

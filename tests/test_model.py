@@ -65,7 +65,7 @@ def test_auc_and_oanet_map_on_a_hand_made_list():
     np.testing.assert_allclose(pose_auc(errs), [0.375, 0.5625, 0.65625])
     # OANet: per-5° accuracy cumulated [.5, .75, .75, .75], averaged up to t
     np.testing.assert_allclose(oanet_map(errs), [0.5, 0.625, 0.6875])
-    assert all(m >= a for m, a in zip(oanet_map(errs), pose_auc(errs)))
+    assert all(m >= a for m, a in zip(oanet_map(errs), pose_auc(errs), strict=False))
 
 
 def test_pose_error_definition():
@@ -230,7 +230,7 @@ class _EarlierCorrFormer(torch.nn.Module):
 
         loc = self.local(self.aconv(self.gattn(x)))
         g, h = to_tokens(x), to_tokens(loc)
-        for sa, ca in zip(self.self_blocks, self.cross_blocks):
+        for sa, ca in zip(self.self_blocks, self.cross_blocks, strict=False):
             g, h = sa(g), sa(h)
             g, h = ca(g, h), ca(h, g)
         return from_tokens(g + h)
@@ -244,7 +244,7 @@ def test_interaction_cross_reproduces_the_earlier_model():
     torch.manual_seed(3)
     old = _EarlierCorrFormer(16, 9, 2).eval()
     assert new.state_dict().keys() == old.state_dict().keys()
-    assert all(torch.equal(a, b) for a, b in zip(new.state_dict().values(), old.state_dict().values()))
+    assert all(torch.equal(a, b) for a, b in zip(new.state_dict().values(), old.state_dict().values(), strict=False))
     x = torch.randn(2, 16, 64, 1)
     with torch.no_grad():
         torch.testing.assert_close(new(x)[0], old(x))

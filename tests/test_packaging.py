@@ -45,5 +45,6 @@ def test_module_entry_point_has_every_command():
     names = {c.name or c.callback.__name__.replace("_", "-") for c in app.registered_commands}
     names |= {g.name for g in app.registered_groups}
     for name in sorted(names):
-        p = subprocess.run([sys.executable, "-m", "dcorr.pipelines.cli", name, "--help"], capture_output=True, text=True)
+        p = subprocess.run([sys.executable, "-m", "dcorr.pipelines.cli", name, "--help"], capture_output=True,
+                           text=True)
         assert p.returncode == 0, (name, p.stderr[-500:])

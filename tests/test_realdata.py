@@ -86,6 +86,9 @@ def test_chessboard_rig_outlier_ratio_matches_reference(shared_data, tmp_path, m
     out, rows = build(tmp_path, posed, extra=["--matcher", matcher])
     ok = [r for r in rows if r["status"] == "ok"]
     assert len(ok) >= 10, Counter(r["status"] for r in rows)
+    # the GT decides: no pair with enough GT-true putatives is dropped (MAGSAC's count no longer matters)
+    assert all(r["gate"] == "gt" for r in rows)
+    assert all(r["n_gt_inliers"] < 5 for r in rows if r["status"] != "ok"), [r for r in rows if r["status"] != "ok"]
     smp = read_samples(out)
     ratios, precs = [], []
     for r in ok:
@@ -188,7 +191,25 @@ def test_sfm_build_labels_a_real_video_and_resumes(shared_data, tmp_path):
     assert st["registered"] >= 6 and st["mean_reprojection_error_px"] < 1.0, st
     ok = [r for r in rows if r["status"] == "ok"]
     assert len(ok) >= 20 and all(r["label_kind"] == "epipolar" for r in ok)
+    gt_rows = [r for r in rows if r["gate"] == "gt"]
+    # no pair with enough GT-true putatives is dropped for too few matches; a pair may still be static
+    # (frames 0 → 1 of visp_cube barely move: true motion 0.05 px)
+    assert gt_rows and all(r["n_gt_inliers"] < 5 for r in gt_rows if r["status"] == "too_few_matches")
+    assert all(r["median_motion_px"] < 2.0 for r in gt_rows if r["status"] == "static")
     assert 0.3 < np.mean([r["outlier_ratio_gt"] for r in ok]) < 0.9
     assert np.median([r["kept_precision_gt"] for r in ok]) > 0.9
     _, again = build(tmp_path, src, extra=["--sfm"])  # resume: reuses the reconstruction
     assert sorted(r["pair_key"] for r in again) == sorted(r["pair_key"] for r in rows)
+
+
+def test_image_folder_intrinsics_are_picked_up(shared_data, tmp_path):
+    """leuven/K.txt (one 3×3 matrix beside the images): the filter estimates E, samples carry K."""
+    out, rows = build(tmp_path, shared_data / "leuven")
+    (r,) = rows
+    assert r["status"] == "ok" and r["gate"] == "estimated"
+    (s,) = read_samples(out).values()
+    import numpy as np
+
+    K = np.loadtxt(shared_data / "leuven" / "K.txt")
+    assert s["meta"]["filter_model_kind"] == "E" and s["meta"]["normalisation"]["kind"] == "intrinsics"
+    assert np.allclose(s["meta"]["frames"][0]["K"], K) and np.allclose(s["meta"]["frames"][1]["K"], K)

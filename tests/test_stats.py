@@ -53,7 +53,8 @@ def test_stats_equal_direct_computation(manifest_dir):
         assert g["outlier_ratio_gt"]["mean"] == pytest.approx(gt.mean(), rel=1e-6)
         assert g["outlier_ratio_gt"]["count"] == len(gt) and g["outlier_ratio_gt"]["max"] == pytest.approx(gt.max())
         assert g["outlier_ratio_est"]["median"] == pytest.approx(np.median(est), abs=0.02)
-        assert g["outlier_ratio_gt"]["hist"] == np.histogram(np.minimum(gt, 0.999999), bins=10, range=(0, 1))[0].tolist()
+        assert g["outlier_ratio_gt"]["hist"] == np.histogram(np.minimum(gt, 0.999999), bins=10, range=(0,
+                                                                                                       1))[0].tolist()
         assert g["n_putative"]["mean"] == pytest.approx(np.mean([r["n_putative"] for r in ok]))
         prec = [r["kept_precision_gt"] for r in ok if r["kept_precision_gt"] is not None]
         assert g["kept_precision_gt"] == pytest.approx(np.mean(prec), rel=1e-6)
@@ -115,7 +116,8 @@ def test_show_lists_sorts_and_draws_extremes(small_ds, tmp_path):
     listed = dcorr("show", str(small_ds), "--sort", "outlier_gt").stdout.splitlines()[1:-1]
     assert [ln.split()[0] for ln in listed] == [r["pair_key"] for r in rows]
     dcorr("show", str(small_ds), "--worst", "2", "--out", str(tmp_path / "worst"))
-    assert sorted(p.name for p in (tmp_path / "worst").iterdir()) == [f"0{k + 1}-{rows[k]['pair_key']}.png" for k in (0, 1)]
+    want = [f"0{k + 1}-{rows[k]['pair_key']}.png" for k in (0, 1)]
+    assert sorted(p.name for p in (tmp_path / "worst").iterdir()) == want
     bad = dcorr("show", str(small_ds), rows[0]["pair_key"], "--out", str(tmp_path / "x.notanimage"), check=False)
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "cannot write that image type" in bad.stderr
 

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from dcorr.manifests.reader import ShardError
 from dcorr.model.data import LoaderConf, make_pipeline
 from dcorr.model.train import TrainConf, load_checkpoint, train
 from dcorr.model.corrmae import CorrMAEConf
@@ -98,7 +99,8 @@ def test_finetune_from_pretrained_beats_untrained_and_eval_json(shards, finetune
 
 def test_resume_is_exact(shards, tmp_path):
     base = dict(kind="pretrain", mae=CorrMAEConf(channels=16), steps=12, lr=1e-3, warmup=2, save_every=100,
-                loader=LoaderConf(shards=(str(shards["train"]),), mode="pretrain", num_kept=64, batch=4, epoch_batches=5))
+                loader=LoaderConf(shards=(str(shards["train"]),), mode="pretrain", num_kept=64, batch=4,
+                                  epoch_batches=5))
     train(TrainConf(out=str(tmp_path / "cont"), **base), quiet=True)
     train(TrainConf(out=str(tmp_path / "cut"), max_steps_this_run=7, **base), quiet=True)  # "interrupted" at 7
     assert load_checkpoint(tmp_path / "cut" / "last.ckpt")["step"] == 7
@@ -106,8 +108,9 @@ def test_resume_is_exact(shards, tmp_path):
         train(TrainConf(out=str(tmp_path / "cut"), **base), quiet=True)  # no silent restart over a run
     train(TrainConf(out=str(tmp_path / "cut"), resume=True, **base), quiet=True)
     cont, cut = losses(tmp_path / "cont"), losses(tmp_path / "cut")
-    assert [r["step"] for r in cut] == list(range(1, 13)) and load_checkpoint(tmp_path / "cut" / "last.ckpt")["step"] == 12
-    for a, b in zip(cont, cut):
+    assert [r["step"] for r in cut] == list(range(1,
+                                                  13)) and load_checkpoint(tmp_path / "cut" / "last.ckpt")["step"] == 12
+    for a, b in zip(cont, cut, strict=False):
         assert a["loss"] == pytest.approx(b["loss"], rel=1e-6, abs=1e-9), (a, b)
 
 
@@ -116,7 +119,8 @@ def test_tensorboard_scalars_when_installed(shards, tmp_path):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     conf = TrainConf(kind="pretrain", out=str(tmp_path / "run"), mae=CorrMAEConf(channels=16), steps=4, warmup=1,
-                     loader=LoaderConf(shards=(str(shards["train"]),), mode="pretrain", num_kept=64, batch=4, epoch_batches=5))
+                     loader=LoaderConf(shards=(str(shards["train"]),), mode="pretrain", num_kept=64, batch=4,
+                                       epoch_batches=5))
     train(conf, quiet=True)
     ea = EventAccumulator(str(tmp_path / "run" / "tb"))
     ea.Reload()
@@ -130,7 +134,8 @@ def test_ddp_two_ranks_on_cpu_see_different_shards(shards, tmp_path):
     cli = Path(sys.executable).with_name("dcorr")
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     p = subprocess.run([str(torchrun), "--nproc_per_node", "2", "--master_port", "29517", str(cli), "pretrain",
-                        "--shards", str(shards["train"]), "--out", str(run), "--steps", "3", "--batch", "2", "--num-kept", "64",
+                        "--shards", str(shards["train"]), "--out", str(run), "--steps", "3", "--batch", "2",
+                        "--num-kept", "64",
                         "--channels", "16", "--no-resample", "--quiet", "--device", "cpu"],
                        capture_output=True, text=True, env=env, timeout=300)
     assert p.returncode == 0, p.stderr[-3000:]
@@ -167,7 +172,7 @@ def test_corrupt_shard_is_skipped_and_counted_or_fatal_when_strict(shards, tmp_p
     good = sum(len(shard_keys(p)) for p in src[:2])
     total = good + len(shard_keys(src[2]))
     assert good <= n < total and len(pipe.dcorr_handler.skipped) >= 1
-    with pytest.raises(Exception):
+    with pytest.raises(ShardError, match="unreadable tar"):
         list(make_pipeline(LoaderConf(shards=(str(bad / "*.tar"),), mode="pretrain", num_kept=32, batch=1,
                                       resampled=False, shuffle=0, strict=True, min_kept=0)))
 
@@ -188,7 +193,8 @@ def test_decoder_refuses_pickle_members(tmp_path):
     buf = io.BytesIO()
     np.save(buf, np.array([{"a": 1}], dtype=object), allow_pickle=True)
     with pytest.raises(SampleError, match="dtype object"):
-        decode_sample({"__key__": "k", "corr.npy": buf.getvalue(), "kept.npy": b"", "score.npy": b"", "meta.json": b"{}"})
+        decode_sample({"__key__": "k", "corr.npy": buf.getvalue(), "kept.npy": b"", "score.npy": b"",
+                       "meta.json": b"{}"})
 
 
 def test_pruner_as_build_filter(finetuned, tmp_path):

@@ -14,14 +14,15 @@ from . import pruner, ransac
 class FilterConf:
     name: str = field(default="ransac", metadata={"flag": "filter", "choices": ("none", "ransac", "pruner"), "help":
                       "none | ransac (USAC MAGSAC: F, or E with intrinsics) | pruner (--checkpoint)"})
-    threshold_px: float = field(default=1.0, metadata={"flag": "ransac-px", "min": 1e-6,  # at 3 px MAGSAC keeps near misses
+    # at 3 px MAGSAC keeps near misses
+    threshold_px: float = field(default=1.0, metadata={"flag": "ransac-px", "min": 1e-6,
                                                        "help": "MAGSAC inlier threshold (px)"})
     confidence: float = 0.999
     max_iters: int = 10000
     checkpoint: str | None = field(default=None, metadata={"flag": "checkpoint",
-                                                           "help": "--filter pruner: a fine-tuned dcorr pruner checkpoint"})
+                                                           "help": "--filter pruner: a fine-tuned pruner checkpoint"})
     pruner_th: float = field(default=1e-4, metadata={"flag": "pruner-th", "min": 1e-12,
-                                                     "help": "--filter pruner: keep if the epipolar distance under Ê is below"})
+                                                     "help": "--filter pruner: keep if epipolar distance under Ê <"})
 
 
 @dataclass

@@ -31,8 +31,10 @@ def pruner_filter(corr: np.ndarray, K1, K2, conf, seed: int, sizes=None):
         return FilterResult(np.zeros(len(corr), bool), error=f"fewer than 16 matches ({len(corr)})")
     known = K1 is not None and K2 is not None
     meta = {"normalisation": {"kind": "intrinsics" if known else "image_size"},
-            "frames": [{"K": None if K1 is None else np.asarray(K1).tolist(), "size": list(sizes[0]) if sizes else None},
-                       {"K": None if K2 is None else np.asarray(K2).tolist(), "size": list(sizes[1]) if sizes else None}]}
+            "frames": [{"K": None if K1 is None else np.asarray(K1).tolist(),
+                        "size": list(sizes[0]) if sizes else None},
+                       {"K": None if K2 is None else np.asarray(K2).tolist(),
+                        "size": list(sizes[1]) if sizes else None}]}
     dist, E = _model(conf.checkpoint).predict(network_coords(corr, meta))
     return FilterResult(dist < conf.pruner_th, model=E, model_kind="E" if known else "E_imgsize",
                         info={"pruner_th": conf.pruner_th})

@@ -41,7 +41,8 @@ def matrix(value, shape: tuple[int, ...], where: str) -> np.ndarray:
     try:
         a = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError):
-        raise ImporterError(f"{where} must be a {'×'.join(map(str, shape))} matrix of numbers, got {value!r:.60}") from None
+        dims = "×".join(map(str, shape))
+        raise ImporterError(f"{where} must be a {dims} matrix of numbers, got {value!r:.60}") from None
     if a.shape != shape:
         raise ImporterError(f"{where} must be {'×'.join(map(str, shape))}, got shape {a.shape}")
     return a

@@ -71,7 +71,8 @@ def _one(unit: Unit, k: str, g: dict, path) -> tuple[dict, dict | None]:
     if len(ys) != len(xs):
         return {**row, "status": "error", "error": f"ys has {len(ys)} entries for {len(xs)} correspondences"}, None
     if not np.all(np.isfinite(t)) or np.linalg.norm(t) < 1e-9 or not np.all(np.isfinite(R)):
-        return {**row, "status": "error", "error": "the GT pose is not finite or t is zero (no epipolar geometry)"}, None
+        return {**row, "status": "error",
+                "error": "the GT pose is not finite or t is zero (no epipolar geometry)"}, None
     corr = np.c_[xs[:, :2] * K1[[0, 1], [0, 1]] + c1, xs[:, 2:] * K2[[0, 1], [0, 1]] + c2].astype(np.float32)
     kept = np.ones(len(corr), bool)
     labels = Labels("epipolar", ys, ys < EPI_TH, np.ones(len(ys), bool), ys)

@@ -133,7 +133,8 @@ def stereo_rig_to_posed(gt_json: Path, out: Path, folder: Path | None = None) ->
         if not (isinstance(p, list) and len(p) == 2 and all(isinstance(x, str) for x in p)):
             raise ImporterError(f"{gt_json}: pair {p!r} is not [left file, right file]")
         pairs.append([len(frames), len(frames) + 1])
-        frames.append({"image": rel(folder / p[0], base), "K": g["K1"], "dist": g.get("D1"), "T_cw": np.eye(4).tolist()})
+        frames.append({"image": rel(folder / p[0], base), "K": g["K1"], "dist": g.get("D1"),
+                       "T_cw": np.eye(4).tolist()})
         frames.append({"image": rel(folder / p[1], base), "K": g["K2"], "dist": g.get("D2"), "T_cw": T2.tolist()})
     write_posed({"format": FORMAT, "frames": frames, "pairs": pairs, "importer": "stereo-rig"}, out)
     return {"frames": len(frames), "pairs": len(pairs)}

@@ -32,7 +32,7 @@ class MatcherConf:
     weights: str | None = field(default=None, metadata={"flag": "weights",
                                                         "help": "learned matchers: your own matcher checkpoint"})
     max_side: int | None = field(default=None, metadata={"flag": "max-side", "min": 32,
-                                                         "help": "learned matchers: long side (default LightGlue 1024, LoFTR 640)"})
+                                                         "help": "learned: long side (LightGlue 1024, LoFTR 640)"})
 
 
 @dataclass(frozen=True)

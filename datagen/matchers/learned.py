@@ -45,7 +45,8 @@ def image_tensor(frame, max_side: int, multiple: int = 1, gray: bool = False, de
         img = cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
     h, w = img.shape[:2]
     s = min(1.0, max_side / max(h, w))
-    tw, th = max(multiple, int(round(w * s)) // multiple * multiple), max(multiple, int(round(h * s)) // multiple * multiple)
+    tw, th = max(multiple, int(round(w * s)) // multiple * multiple), max(multiple,
+                                                                          int(round(h * s)) // multiple * multiple)
     if (tw, th) != (w, h):
         img = cv2.resize(img, (tw, th), interpolation=cv2.INTER_AREA)
     t = torch.from_numpy(np.ascontiguousarray(img)).float().div_(255.0)

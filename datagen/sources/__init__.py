@@ -38,54 +38,64 @@ def _media_in_folder(folder: Path) -> tuple[list[Path], list[Path]]:
     return vids, imgs
 
 
+def _synthetic(s: str) -> list[SourceSpec]:
+    name = s.split(":", 1)[1] or "default"
+    try:
+        synthetic.parse_name(name)
+    except ValueError as e:
+        raise SourceError(str(e)) from None
+    return [SourceSpec("synthetic", name)]
+
+
+def _glob(s: str) -> list[SourceSpec]:
+    paths = [Path(m) for m in sorted(glob.glob(s))]
+    if not paths:
+        raise SourceError(f"--source {s!r}: the glob matches nothing")
+    specs = []
+    for p in paths:
+        if p.is_dir():
+            specs.extend(_folder_specs(p))
+        elif p.suffix.lower() not in IMAGE_EXTS:
+            specs.append(_file_spec(p))
+    imgs = [p for p in paths if p.is_file() and p.suffix.lower() in IMAGE_EXTS]
+    return specs + ([SourceSpec("images", s, tuple(str(p) for p in imgs))] if imgs else [])
+
+
+def _colmap(s: str) -> list[SourceSpec]:
+    model, _, imgs = s.split(":", 1)[1].partition("@")
+    if not Path(model).is_dir():
+        raise SourceError(f"--source {s!r}: no COLMAP model folder {model!r}")
+    parent = Path(model).parent
+    imgs = imgs or str(parent.parent / "images" if parent.name == "sparse" else parent / "images")
+    return [SourceSpec("colmap", model, (imgs,))]
+
+
+def _path(s: str) -> list[SourceSpec]:
+    p = Path(s)
+    if not p.exists():
+        raise SourceError(f"--source {s!r}: no such file or folder")
+    return _folder_specs(p) if p.is_dir() else [_file_spec(p)]
+
+
 def discover(sources: list[str]) -> list[SourceSpec]:
     """Expand --source strings into specs, in a deterministic order.
 
     A video file → one source; a folder → one source per video in it plus one ordered image
-    sequence of its images; a glob → each match as above; `synthetic:NAME` → a rendered scene.
-    A folder with no media yields an 'invalid' spec (recorded as a skip, the build goes on);
-    a path that does not exist raises SourceError (a user typo deserves a clear stop).
+    sequence of its images; a glob → each match as above; `synthetic:NAME[@SCENE]` → a rendered
+    scene; `colmap:MODEL[@IMAGES]` → a COLMAP model. A folder with no media yields an 'invalid' spec
+    (recorded as a skip, the build goes on); a path that does not exist raises SourceError (a user
+    typo deserves a clear stop).
     """
     specs: list[SourceSpec] = []
     for s in sources:
         if s.startswith("synthetic:"):
-            name = s.split(":", 1)[1] or "default"
-            try:
-                synthetic.parse_name(name)
-            except ValueError as e:
-                raise SourceError(str(e)) from None
-            specs.append(SourceSpec("synthetic", name))
-            continue
-        if any(ch in s for ch in "*?["):
-            matches = sorted(glob.glob(s))
-            if not matches:
-                raise SourceError(f"--source {s!r}: the glob matches nothing")
-            paths = [Path(m) for m in matches]
-            files = [p for p in paths if p.is_file()]
-            imgs = [p for p in files if p.suffix.lower() in IMAGE_EXTS]
-            for p in paths:
-                if p.is_dir():
-                    specs.extend(_folder_specs(p))
-                elif p.suffix.lower() not in IMAGE_EXTS:
-                    specs.append(_file_spec(p))
-            if imgs:
-                specs.append(SourceSpec("images", s, tuple(str(p) for p in imgs)))
-            continue
-        if s.startswith("colmap:"):
-            model, _, imgs = s.split(":", 1)[1].partition("@")
-            if not Path(model).is_dir():
-                raise SourceError(f"--source {s!r}: no COLMAP model folder {model!r}")
-            imgs = imgs or str(Path(model).parent.parent / "images" if Path(model).parent.name == "sparse"
-                               else Path(model).parent / "images")
-            specs.append(SourceSpec("colmap", model, (imgs,)))
-            continue
-        p = Path(s)
-        if not p.exists():
-            raise SourceError(f"--source {s!r}: no such file or folder")
-        if p.is_dir():
-            specs.extend(_folder_specs(p))
+            specs += _synthetic(s)
+        elif any(ch in s for ch in "*?["):
+            specs += _glob(s)
+        elif s.startswith("colmap:"):
+            specs += _colmap(s)
         else:
-            specs.append(_file_spec(p))
+            specs += _path(s)
     return specs
 
 

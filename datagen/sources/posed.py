@@ -57,12 +57,9 @@ def _matrix(v, shape: tuple[int, int]) -> bool:
             all(isinstance(r, list) and len(r) == shape[1] and all(_is_num(x) for x in r) for r in v))
 
 
-def _check_frame(f, i: int, path: str) -> None:
+def _check_paths(f: dict, where: str) -> None:
     from dcorr.manifests.reader import local_path
 
-    where = f"{path}: frame {i}"
-    if not isinstance(f, dict):
-        raise PosedError(f"{where} is not an object")
     if not isinstance(f.get("image"), str):
         raise PosedError(f"{where}: 'image' must be a file path")
     for k in PATH_FIELDS:
@@ -70,6 +67,9 @@ def _check_frame(f, i: int, path: str) -> None:
             if not isinstance(f[k], str):
                 raise PosedError(f"{where}: {k!r} must be a file path, got {f[k]!r:.40}")
             local_path(f[k], where, repr(k))
+
+
+def _check_numbers(f: dict, where: str) -> None:
     for k, shape in (("K", (3, 3)), ("depth_K", (3, 3)), ("T_cw", (4, 4)), ("H", (3, 3))):
         if f.get(k) is not None and not _matrix(f[k], shape):
             raise PosedError(f"{where}: {k!r} must be a {shape[0]}×{shape[1]} matrix of numbers, got {f[k]!r:.40}")
@@ -81,6 +81,14 @@ def _check_frame(f, i: int, path: str) -> None:
             raise PosedError(f"{where}: {k!r} must be a number > 0, got {f[k]!r:.40}")
     if f.get("timestamp") is not None and not _is_num(f["timestamp"]):
         raise PosedError(f"{where}: 'timestamp' must be a number, got {f['timestamp']!r:.40}")
+
+
+def _check_frame(f, i: int, path: str) -> None:
+    where = f"{path}: frame {i}"
+    if not isinstance(f, dict):
+        raise PosedError(f"{where} is not an object")
+    _check_paths(f, where)
+    _check_numbers(f, where)
 
 
 def _check_pairs(doc: dict, n: int, path: str) -> None:
@@ -122,7 +130,7 @@ def load(path: str) -> dict:
 def probe(path: str) -> dict:
     doc = load(path)
     pairs = [tuple(sorted(p)) for p in doc.get("pairs") or []]
-    overlap = dict(zip(pairs, doc["overlap"])) if doc.get("overlap") is not None else {}
+    overlap = dict(zip(pairs, doc["overlap"], strict=False)) if doc.get("overlap") is not None else {}
     return {"n_frames": len(doc["frames"]), "fps": doc.get("fps"), "pairs": pairs or None, "overlap": overlap}
 
 
@@ -209,9 +217,11 @@ def read_frame(path: str, i: int, long_side: int | None, max_pixels: int | None 
     depth, why_d = _map(base, f, "depth", "depth_scale", size)
     disp, why_p = _map(base, f, "disparity", "disparity_scale", size)
     notes += [w for w in (why_d, why_p) if w]
-    fr = make_frame(i, img, long_side, orig_size=size, name=_resolve(base, f["image"]), timestamp=f.get("timestamp"), K=K, pose=T,
+    fr = make_frame(i, img, long_side, orig_size=size, name=_resolve(base, f["image"]), timestamp=f.get("timestamp"),
+                    K=K, pose=T,
                     depth=depth, disparity=disp,
-                    depth_K=np.asarray(f["depth_K"], np.float64) if f.get("depth_K") is not None and depth is not None else None,
+                    depth_K=np.asarray(f["depth_K"],
+                                       np.float64) if f.get("depth_K") is not None and depth is not None else None,
                     dist=np.asarray(f["dist"], np.float64) if f.get("dist") is not None else None)
     H = _homography(f, notes)
     if H is not None:

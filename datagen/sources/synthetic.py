@@ -52,7 +52,8 @@ class Scene:
     noise: float = 2.0  # sensor noise sigma, grey levels
 
 
-def _box(cx: float, cz: float, size: float, height: float, floor_y: float, textures: tuple[str, str, str]) -> list[Quad]:
+def _box(cx: float, cz: float, size: float, height: float, floor_y: float,
+         textures: tuple[str, str, str]) -> list[Quad]:
     """Four visible sides + top of an axis-aligned box standing on the floor (y down: top is floor_y - height)."""
     h, s = size / 2, size
     x0, x1, z0, z1, top = cx - h, cx + h, cz - h, cz + h, floor_y - height
@@ -104,7 +105,8 @@ def _random_room(rng: np.random.Generator) -> tuple[Quad, ...]:
     room = [
         Quad((-5, floor, -1), (10, 0, 0), (0, 0, 9), str(w[0]), tile=float(rng.uniform(1.2, 2.2)), shade=0.9),
         Quad((-5, -2.5, 7.5), (10, 0, 0), (0, floor + 2.5, 0), str(w[1]), tile=float(rng.choice([0.0, 2.5]))),
-        Quad((-3.5, -2.5, -1), (0, 0, 8.5), (0, floor + 2.5, 0), str(w[2]), tile=float(rng.uniform(1.2, 2.2)), shade=0.8),
+        Quad((-3.5, -2.5, -1), (0, 0, 8.5), (0, floor + 2.5, 0), str(w[2]), tile=float(rng.uniform(1.2, 2.2)),
+             shade=0.8),
         Quad((3.5, -2.5, 7.5), (0, 0, -8.5), (0, floor + 2.5, 0), str(w[3]), tile=float(rng.uniform(1.2, 2.5))),
     ]
     for _ in range(int(rng.integers(1, 4))):  # posters on the back wall
@@ -287,7 +289,8 @@ def read(name: str, indices: list[int], long_side: int | None, seed: int):
     for i in sorted(set(indices)):
         T = pose(sc, i, seed)
         img, depth = render(sc, T, seed, i)
-        yield i, make_frame(i, img, long_side, timestamp=i / sc.fps, name=f"synthetic:{name}#{i}", K=K, pose=T, depth=depth)
+        yield i, make_frame(i, img, long_side, timestamp=i / sc.fps, name=f"synthetic:{name}#{i}", K=K, pose=T,
+                            depth=depth)
 
 
 def write_video(name: str, path: str, seed: int = 0, n_frames: int | None = None, fps: int = 30) -> None:

@@ -1,0 +1,135 @@
+"""`dcorr build --executor ray`: one Ray task per work unit, on an existing cluster (--ray-address)
+or a local one this process starts (num_cpus = --workers, default all cores).
+
+Each task calls the same `run_unit` the local pool calls and commits into --out, so the output
+must be storage every node sees (a shared filesystem): with more than one node the driver writes a
+marker into --out and checks, with one task pinned to each node, that every node sees it.
+
+Resources: SIFT units ask for one CPU; learned matchers with CUDA ask for --gpus-per-task (default
+1; fractional shares let Ray pack several units on a GPU). Faults: a task whose worker or node dies
+is retried by Ray (max_retries); the unit's atomic commit makes a retry leave the same bytes. Bad
+input never raises inside a unit (it becomes a recorded skip), so exceptions are not retried.
+"""
+from __future__ import annotations
+
+import logging
+import os
+import uuid
+from pathlib import Path
+
+from dcorr.datagen.matchers import LEARNED
+
+MAX_RETRIES = 3
+PID_DIR_ENV = "DCORR_RAY_PID_DIR"  # tests: each task writes <unit>.pid here when it starts
+
+
+def _unit_task(unit, uconf, out: str, runtime) -> dict:
+    from dcorr.datagen.worker import run_unit
+
+    pid_dir = os.environ.get(PID_DIR_ENV)
+    if pid_dir:
+        Path(pid_dir, f"{unit.name}.pid").write_text(str(os.getpid()))
+    return run_unit(unit, uconf, out, None, runtime)
+
+
+def _visible(marker: str) -> bool:
+    return os.path.exists(marker)
+
+
+def _import_ray():
+    try:
+        import ray
+    except ImportError:
+        from .build import BuildError
+
+        raise BuildError("--executor ray needs Ray: pip install 'dcorr[ray]' (from a checkout: pip install '.[ray]')") \
+            from None
+    return ray
+
+
+def _start(ray, ex) -> bool:
+    """Connect (or start a local cluster). Returns whether this process started it."""
+    if ray.is_initialized():
+        return False
+    kw = dict(include_dashboard=False, log_to_driver=False, logging_level=logging.ERROR, ignore_reinit_error=True)
+    if ex.ray_address:
+        ray.init(address=ex.ray_address, **kw)
+    else:
+        ray.init(num_cpus=ex.workers or os.cpu_count() or 1, **kw)
+    return True
+
+
+def check_shared(ray, out: str) -> None:
+    """With several alive nodes, every node must see --out (a marker written here)."""
+    from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+    from .build import BuildError
+
+    nodes = [n for n in ray.nodes() if n.get("Alive")]
+    if len(nodes) < 2:
+        return
+    marker = Path(out) / ".tmp" / f"ray-probe-{uuid.uuid4().hex}"
+    marker.parent.mkdir(parents=True, exist_ok=True)
+    marker.write_text("dcorr")
+    probe = ray.remote(num_cpus=0)(_visible)
+    try:
+        seen = ray.get([probe.options(scheduling_strategy=NodeAffinitySchedulingStrategy(n["NodeID"], soft=False))
+                        .remote(str(marker)) for n in nodes])
+    finally:
+        marker.unlink(missing_ok=True)
+    blind = [n.get("NodeManagerAddress", n["NodeID"]) for n, ok in zip(nodes, seen, strict=False) if not ok]
+    if blind:
+        raise BuildError(
+            f"--out {out} is not visible from Ray node(s) {', '.join(blind)}: put it on storage every node "
+            "mounts (a shared filesystem path)"
+        )
+
+
+def resources(unit_conf, ex) -> dict:
+    """Per-task resources: a GPU share for learned matchers on CUDA, else one CPU."""
+    if unit_conf.matcher.name in LEARNED and ex.device != "cpu":
+        return {"num_cpus": 1, "num_gpus": 1.0 if ex.gpus_per_task is None else ex.gpus_per_task}
+    return {"num_cpus": 1}
+
+
+def run_ray(tasks: list, out: str, ex, advance) -> None:
+    """tasks: [(Unit, UnitConf)]; advance(pairs, units) after each finished unit."""
+    ray = _import_ray()
+    started = _start(ray, ex)
+    try:
+        check_shared(ray, out)
+        task = ray.remote(_unit_task)
+        refs = {}
+        for u, uconf in tasks:
+            opts = {**resources(uconf, ex), "max_retries": MAX_RETRIES, "retry_exceptions": False}
+            if opts.get("num_gpus") and not ray.cluster_resources().get("GPU"):
+                opts.pop("num_gpus")  # a CPU-only cluster still builds (learned matchers on CPU)
+            refs[task.options(**opts).remote(u, uconf, out, ex.runtime)] = u
+        _wait(ray, refs, advance)
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def _wait(ray, refs: dict, advance) -> None:
+    from .build import BuildError
+
+    pending = list(refs)
+    try:
+        while pending:
+            done, pending = ray.wait(pending, num_returns=len(pending), timeout=0.5, fetch_local=False)
+            for r in done:
+                try:
+                    ray.get(r)  # a unit that failed for a system reason after its retries raises here
+                except ray.exceptions.RayError as e:
+                    cause = getattr(e, "cause", None) or e
+                    why = (str(cause).strip().splitlines() or [type(cause).__name__])[-1][:300]
+                    raise BuildError(
+                        f"unit {refs[r].name} failed on Ray ({type(cause).__name__}: {why}); "
+                        "committed units are kept: re-run the same command to resume"
+                    ) from None
+                advance(len(refs[r].pairs), 1)
+    except KeyboardInterrupt:
+        for r in pending:
+            ray.cancel(r, force=True)
+        raise
