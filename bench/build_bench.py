@@ -13,7 +13,6 @@ over 1× and 4× the input (4 copies of the video as separate sources; target: f
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import shutil
 import subprocess
@@ -93,7 +92,9 @@ def dcorr_build(sources: list[str], workers: int) -> tuple[float, int, int]:
         args += ["--source", s]
     p = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, check=True)
     line = [ln for ln in p.stdout.splitlines() if ln.startswith("BENCH")][-1].split()
-    ok = json.loads((Path(out) / "dataset.json").read_text())["pairs_ok"]
+    from dcorr.manifests.reader import Dataset
+
+    ok = Dataset(out).doc["pairs_ok"]
     shutil.rmtree(out)
     return float(line[1]), ok, int(line[2])
 

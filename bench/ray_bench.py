@@ -80,10 +80,11 @@ def main() -> None:
     rows = []
     t_l1 = build(tmp / "l1", [*src, "--workers", "1"])
     t_ln = build(tmp / "ln", [*src, "--workers", str(n)])
-    import json
 
-    pairs = json.loads((tmp / "l1" / "dataset.json").read_text())["pairs_attempted"]
-    units = json.loads((tmp / "l1" / "dataset.json").read_text())["units_done"]
+    from dcorr.manifests.layout import Layout
+    from dcorr.manifests.reader import Dataset
+
+    pairs, units = Dataset(tmp / "l1").doc["pairs_attempted"], Dataset(tmp / "l1").doc["units_done"]
     cold = ray_cluster(n, tmp / "ray-n")
     t_rn = build(tmp / "rn", [*src, "--executor", "ray", "--ray-address", "auto"])
     ov = overhead_ms()
@@ -91,7 +92,7 @@ def main() -> None:
     t_r1 = build(tmp / "r1", [*src, "--executor", "ray", "--ray-address", "auto"])
     subprocess.run([str(BIN / "ray"), "stop", "--force"], capture_output=True)
     same = all(
-        (tmp / "rn" / "shards" / p.name).read_bytes() == p.read_bytes() for p in (tmp / "l1" / "shards").glob("*.tar")
+        Layout(tmp / "rn").shard(p.name).read_bytes() == p.read_bytes() for p in Layout(tmp / "l1").shard_files()
     )
     for name, t in (
         ("local, 1 worker", t_l1),

@@ -15,13 +15,15 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 
-from dcorr.manifests.schema import table
+from dcorr.manifests.codec import table
+from dcorr.manifests.layout import Layout
 from dcorr.manifests.stats import compute, load
 
 
 def make(root: Path, rows: int, files: int = 100) -> None:
     rng = np.random.default_rng(0)
-    (root / "manifests").mkdir(parents=True)
+    lay = Layout(root)
+    lay.manifests.mkdir(parents=True)
     per = rows // files
     for f in range(files):
         n = rng.integers(100, 2001, per)
@@ -35,7 +37,7 @@ def make(root: Path, rows: int, files: int = 100) -> None:
                  "outlier_ratio_est": float(1 - kept[i] / n[i]),
                  "outlier_ratio_gt": None if np.isnan(gt[i]) else float(gt[i]),
                  "kept_precision_gt": None if np.isnan(gt[i]) else 0.95} for i in range(per)]
-        pq.write_table(table(recs), root / "manifests" / f"u{f:04d}.parquet")
+        pq.write_table(table(recs), lay.manifest(f"u{f:04d}"))
 
 
 def python_loop(root: Path) -> dict:

@@ -67,6 +67,12 @@ def shard_name(unit: str, part: int) -> str:
     return f"{unit}-{part:03d}.tar"
 
 
+def dataset_of_shard(path: str | Path) -> Path | None:
+    """The dataset folder a shard file sits in (DIR/shards/x.tar → DIR), or None."""
+    p = Path(path)
+    return p.parent.parent if p.parent.name == SHARDS and Layout(p.parent.parent).is_dataset() else None
+
+
 def source_of_shard(name: str) -> str | None:
     """Shard file name → source id (None for names dcorr does not write)."""
     m = SHARD_RE.match(name)

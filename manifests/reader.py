@@ -22,7 +22,7 @@ import pyarrow.dataset as pads
 import pyarrow.parquet as pq
 
 from . import codec
-from .layout import COMPACT_PREFIX, KEY_RE, DatasetError, Layout, source_of_shard
+from .layout import COMPACT_PREFIX, KEY_RE, SHARDS, DatasetError, Layout, source_of_shard
 from .schema import MANIFEST_SCHEMA
 
 MAX_MEMBER = 64 << 20  # bytes; a 2000-match corr.npy is 32 KB
@@ -233,4 +233,4 @@ def summary_doc(root: str | Path, config: dict, seed: int, weights: dict, comple
     return {"schema_version": SCHEMA_VERSION, "dcorr_version": dcorr_version(), "seed": seed,
             "source_weights": weights or {}, "config": config, "complete": complete, "units_done": n_units,
             "pairs_attempted": sum(counts.values()), "pairs_ok": counts.get("ok", 0), "status_counts": counts,
-            "shards": [p.name for p in lay.shard_files()], **extra}
+            SHARDS: [p.name for p in lay.shard_files()], **extra}

@@ -19,7 +19,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from .layout import DatasetError, Layout, write_json
+from .layout import SHARDS, DatasetError, Layout, write_json
 from .reader import Dataset, local_path
 
 SET_FIELDS = ("domain", "matcher", "source", "source_kind", "label_kind", "filter")
@@ -116,7 +116,7 @@ def write_subset(roots, sel: Selection, out: Path, expr: str = "") -> dict:
     for root, shard, key in zip(t["root"].to_pylist(), t["shard"].to_pylist(), t["pair_key"].to_pylist(), strict=False):
         by_shard.setdefault(str(Layout(Path(root)).shard(shard)), []).append(key)
     doc = {"format": "dcorr-subset/1", "expr": expr, "selection": asdict(sel), "datasets": [str(r) for r in roots],
-           "pairs": len(t), "shards": {k: sorted(v) for k, v in sorted(by_shard.items())}}
+           "pairs": len(t), SHARDS: {k: sorted(v) for k, v in sorted(by_shard.items())}}
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     write_json(out, doc)
@@ -130,10 +130,10 @@ def read_subset(path: str | Path) -> dict[str, frozenset[str]]:
         doc = json.loads(Path(path).read_text())
     except (OSError, ValueError) as e:
         raise ValueError(f"{path}: not a readable subset file ({e})") from None
-    if not isinstance(doc, dict) or doc.get("format") != "dcorr-subset/1" or not isinstance(doc.get("shards"), dict):
+    if not isinstance(doc, dict) or doc.get("format") != "dcorr-subset/1" or not isinstance(doc.get(SHARDS), dict):
         raise ValueError(f"{path}: not a dcorr subset file")
     out = {}
-    for url, keys in doc["shards"].items():
+    for url, keys in doc[SHARDS].items():
         local_path(url, str(path), "shard")
         if not url.endswith(".tar") or not isinstance(keys, list) or not all(isinstance(k, str) for k in keys):
             raise ValueError(f"{path}: shard entry {url!r} is not a .tar path with a list of keys")

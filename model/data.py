@@ -29,7 +29,8 @@ import torch
 import webdataset as wds
 
 from dcorr.manifests.codec import SampleError, decode_sample
-from dcorr.manifests.reader import Dataset, ShardError, iter_tar, open_stream
+from dcorr.manifests.layout import Layout, dataset_of_shard
+from dcorr.manifests.reader import Dataset, ShardError, is_dataset, iter_tar, open_stream
 
 from .transforms import PRETRAIN_ON, Transform
 
@@ -69,8 +70,8 @@ def expand_shards(patterns) -> list[str]:
         if "{" in p or (":" in p.split("/")[0] and not os.path.exists(p)):
             urls += list(wds.shardlists.expand_urls(p))
         elif os.path.isdir(p):
-            found = Dataset(p).shards() if (Path(p) / "dataset.json").exists() else []
-            urls += found or sorted(glob.glob(os.path.join(p, "shards", "*.tar")) or glob.glob(os.path.join(p,
+            found = Dataset(p).shards() if is_dataset(p) else []
+            urls += found or sorted(glob.glob(str(Layout(Path(p)).shards / "*.tar")) or glob.glob(os.path.join(p,
                                                                                                             "*.tar")))
         else:
             hits = sorted(glob.glob(p))
@@ -116,12 +117,12 @@ def shard_weights(urls: list[str]) -> list[float] | None:
     """Per-shard draw weights for resampled reading: (pairs in the shard) × (its part's `weight` in a
     mixture's dataset.json), so every pair of a part is drawn at the part's rate. None: uniform
     (shards not in a dcorr dataset folder, or no weights other than 1)."""
-    roots = {str(Path(u).parent.parent) for u in urls}
-    if any(Path(u).parent.name != "shards" or not (Path(u).parent.parent / "dataset.json").exists() for u in urls):
+    roots = [dataset_of_shard(u) for u in urls]
+    if any(r is None for r in roots):
         return None
-    if all(all(w == 1.0 for w in _dataset(r).source_weights().values()) for r in roots):
+    if all(all(w == 1.0 for w in _dataset(str(r)).source_weights().values()) for r in set(roots)):
         return None  # plain dataset: keep the uniform draw
-    return [_dataset(str(Path(u).parent.parent)).shard_weights([u])[0] for u in urls]
+    return [_dataset(str(r)).shard_weights([u])[0] for r, u in zip(roots, urls, strict=True)]
 
 
 def shard_stream(urls: list[str], conf: LoaderConf, epoch: int, weights: list[float] | None = None):

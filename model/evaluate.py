@@ -9,7 +9,7 @@ through --init, its pre-training shards, as recorded in the checkpoints): shared
 from __future__ import annotations
 
 from collections import defaultdict
-from dataclasses import replace
+from dataclasses import fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -32,7 +32,8 @@ def training_roots(checkpoint: str, depth: int = 3) -> list[str]:
         if not path or not Path(path).is_file():
             break
         cfg = load_checkpoint(path).get("config") or {}
-        roots += [s for s in (cfg.get("loader") or {}).get("shards") or [] if Path(s).is_dir()]
+        loader = cfg.get("loader") or {}
+        roots += [s for s in loader.get(fields(LoaderConf)[0].name) or [] if Path(s).is_dir()]  # LoaderConf.shards
         path = cfg.get("init")
     return roots
 

@@ -90,6 +90,7 @@ def test_same_seed_gives_byte_identical_shards(built, plane_video, tmp_path):
         assert x.read_bytes() == y.read_bytes(), f"{x.name} differs between runs"
 
 
+@pytest.mark.slow
 def test_resume_after_kill_9(plane_video, tmp_path):
     args = ["--source", str(plane_video), "--unit-pairs", "1", "--workers", "1", "--quiet"]
     ref = tmp_path / "ref"
@@ -128,6 +129,7 @@ def test_changed_config_into_same_dir_is_refused(built, plane_video):
     assert p.returncode == 2 and "different config" in p.stderr
 
 
+@pytest.mark.slow
 def test_matcher_variants_order_by_outliers(plane_video, tmp_path):
     """sift-ratio and sift-mutual discard ambiguous matches: fewer putatives, fewer true outliers."""
     res = {}

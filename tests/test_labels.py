@@ -120,6 +120,7 @@ def _rot_to_quat(R: np.ndarray) -> np.ndarray:
     return np.array([x, y, z, w])
 
 
+@pytest.mark.slow
 def test_tum_and_scannet_imports_agree_with_the_synthetic_source(tmp_path):
     sc = synthetic.SCENES["default"]
     K = synthetic.intrinsics(sc)

@@ -119,6 +119,7 @@ def test_loftr_plumbing_with_random_weights(frames):
     assert (corr[:, [0, 2]] >= -1).all() and (corr[:, [0, 2]] <= w).all() and (corr[:, [1, 3]] <= h).all()
 
 
+@pytest.mark.slow
 @needs["xfeat-lighterglue"]
 def test_xfeat_has_far_fewer_true_outliers_than_sift_nn(tmp_path):
     """Real weights on the synthetic scene (exact GT). Measured: xfeat ≈ 0.11, sift-nn ≈ 0.62."""

@@ -295,6 +295,7 @@ def inlier_sets(rng, batch: int, m: int) -> torch.Tensor:
     return torch.from_numpy(np.stack([synthetic_correspondences(rng, m, 1.0)[0] for _ in range(batch)])).float()
 
 
+@pytest.mark.slow
 def test_corrmae_training_reduces_reconstruction_loss():
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
@@ -314,6 +315,7 @@ def test_corrmae_training_reduces_reconstruction_loss():
     assert after < before / 5
 
 
+@pytest.mark.slow
 def test_tiny_pruner_overfits_a_fixed_batch():
     torch.manual_seed(0)
     rng = np.random.default_rng(1)

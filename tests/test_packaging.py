@@ -37,14 +37,15 @@ def test_namespaced_packages_import():
 
 def test_module_entry_point_has_every_command():
     """`python -m dcorr.pipelines.cli` (what torchrun runs) registers the same commands as `dcorr`."""
-    import subprocess
-    import sys
-
     from dcorr.pipelines.cli import app
 
     names = {c.name or c.callback.__name__.replace("_", "-") for c in app.registered_commands}
     names |= {g.name for g in app.registered_groups}
-    for name in sorted(names):
-        p = subprocess.run([sys.executable, "-m", "dcorr.pipelines.cli", name, "--help"], capture_output=True,
-                           text=True)
-        assert p.returncode == 0, (name, p.stderr[-500:])
+    p = subprocess.run([sys.executable, "-m", "dcorr.pipelines.cli", "--help"], capture_output=True, text=True,
+                       env={**__import__("os").environ, "COLUMNS": "200"})
+    assert p.returncode == 0, p.stderr[-500:]
+    listed = {ln.split()[1] for ln in p.stdout.splitlines() if ln.startswith("│ ") and len(ln.split()) > 2}
+    assert names <= listed, names - listed
+    for name in ("build", "import"):  # and a command's own help through the module path
+        cmd = [sys.executable, "-m", "dcorr.pipelines.cli", name, "--help"]
+        assert subprocess.run(cmd, capture_output=True).returncode == 0

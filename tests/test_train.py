@@ -54,6 +54,7 @@ def test_loader_batches_are_normalised_with_labels(shards):
     np.testing.assert_allclose(d, b["gt_err"][0].double().numpy(), rtol=1e-3, atol=1e-7)
 
 
+@pytest.mark.slow
 def test_pretrain_lowers_reconstruction_loss(shards, tmp_path):
     run = tmp_path / "pre"
     dcorr("pretrain", "--shards", str(shards["train"]), "--out", str(run), "--steps", "80", "--batch", "8",
@@ -80,6 +81,7 @@ def finetuned(shards, tmp_path_factory) -> Path:
     return root
 
 
+@pytest.mark.slow
 def test_finetune_from_pretrained_beats_untrained_and_eval_json(shards, finetuned):
     tmp_path = finetuned
     rep = {}
@@ -128,6 +130,7 @@ def test_tensorboard_scalars_when_installed(shards, tmp_path):
     assert got == pytest.approx([r["loss"] for r in losses(tmp_path / "run")], rel=1e-6)
 
 
+@pytest.mark.slow
 def test_ddp_two_ranks_on_cpu_see_different_shards(shards, tmp_path):
     run = tmp_path / "ddp"
     torchrun = Path(sys.executable).with_name("torchrun")
@@ -197,6 +200,7 @@ def test_decoder_refuses_pickle_members(tmp_path):
                        "meta.json": b"{}"})
 
 
+@pytest.mark.slow
 def test_pruner_as_build_filter(finetuned, tmp_path):
     ft = finetuned / "ft"
     out = tmp_path / "boot"
@@ -213,3 +217,109 @@ def test_pruner_as_build_filter(finetuned, tmp_path):
     assert prec > 0.8
     p = dcorr("build", "--source", "synthetic:small", "--out", str(tmp_path / "x"), "--filter", "pruner", check=False)
     assert p.returncode == 2 and "--checkpoint" in p.stderr
+
+
+def _fake_dataset(root: Path, samples: list[dict]) -> Path:
+    """Real tars through dcorr's writer and codec, with controlled contents: each dict gives corr
+    (N, 4) pixels, kept (N,), optional gt_reproj (N,)."""
+    from dcorr.datagen.writer import UnitWriter
+    from dcorr.manifests.codec import encode_sample
+
+    w = UnitWriter(root, "s000-fake-u00000", 1000, 512e6)
+    rows = []
+    for k, s in enumerate(samples):
+        key = f"s000-fake-{k:06d}-{k + 1:06d}"
+        meta = {"key": key, "source": "fake", "source_kind": "synthetic", "domain": "", "seed": 0,
+                "frames": [{"index": i, "size": [640, 480], "K": None} for i in (k, k + 1)],
+                "matcher": {}, "filter": {}, "normalisation": {"kind": "image_size"},
+                "gt": {"label_kind": "reprojection" if "gt_reproj" in s else None}}
+        arrays = {"corr": s["corr"].astype(np.float32), "kept": s["kept"], "score": np.ones(len(s["corr"]), np.float32)}
+        if "gt_reproj" in s:
+            arrays["gt_reproj"] = s["gt_reproj"].astype(np.float32)
+        shard = w.write(encode_sample(key, arrays, meta))
+        rows.append({"pair_key": key, "unit": w.unit, "shard": shard, "status": "ok", "n_putative": len(s["corr"]),
+                     "n_kept": int(s["kept"].sum())})
+    w.commit(rows)
+    return root
+
+
+def test_no_masked_target_has_a_visible_copy(tmp_path):
+    """Regression: short kept sets were padded by repetition, so 96 / 79 / 47 / 18 % of masked targets
+    (kept = 64 / 128 / 256 / 400 of M = 512) had an exact copy among the visible tokens."""
+    from dcorr.model.corrmae import CorrMAE
+
+    M, rng = 64, np.random.default_rng(0)
+    samples = []
+    for kept in (M // 8, M // 2, M, M // 8, M // 2, M):
+        corr = rng.uniform(0, 400, (300, 4))
+        mask = np.zeros(300, bool)
+        mask[rng.choice(300, kept, replace=False)] = True
+        samples.append({"corr": corr, "kept": mask})
+    ds = _fake_dataset(tmp_path / "ds", samples)
+    conf = LoaderConf(shards=(str(ds),), mode="pretrain", num_kept=M, min_kept=8, batch=2, resampled=False, shuffle=0)
+    mae = CorrMAE(CorrMAEConf(channels=8))
+    sizes, leaked, targets = [], 0, 0
+    for b in make_pipeline(conf):
+        x = b["corr"]
+        sizes.append(x.shape[1])
+        for row in x:
+            assert len(np.unique(row.numpy(), axis=0)) == len(row)  # no repeats at all
+        m_idx, v_idx = mae.mask(x)
+        for s in range(x.shape[0]):
+            masked = {tuple(r) for r in x[s, m_idx[s]].tolist()}
+            visible = {tuple(r) for r in x[s, v_idx[s]].tolist()}
+            leaked += len(masked & visible)
+            targets += len(masked)
+    assert leaked == 0 and targets > 0
+    assert sorted(sizes) == [M // 8, M // 2, M]  # batched by size, trimmed to the batch's smallest
+
+
+def test_pretrain_on_gt_reads_exactly_the_gt_inliers(tmp_path):
+    from dcorr.model.data import LoaderStarved
+
+    rng = np.random.default_rng(1)
+    samples, want = [], []
+    for _ in range(3):
+        err = rng.uniform(0, 8, 200)
+        err[rng.choice(200, 30, replace=False)] = np.nan  # unlabelled: never an inlier
+        samples.append({"corr": rng.uniform(0, 400, (200, 4)), "kept": rng.random(200) < 0.2, "gt_reproj": err})
+        with np.errstate(invalid="ignore"):
+            want.append(set(np.flatnonzero(err < 3.0)))
+    samples.append({"corr": rng.uniform(0, 400, (200, 4)), "kept": np.ones(200, bool)})  # no GT: skipped, counted
+    ds = _fake_dataset(tmp_path / "ds", samples)
+    conf = LoaderConf(shards=(str(ds),), mode="pretrain", pretrain_on="gt", num_kept=1000, min_kept=8, batch=1,
+                      resampled=False, shuffle=0)
+    pipe = make_pipeline(conf)
+    got = [set(b["index"][0].tolist()) for b in pipe]
+    assert sorted(map(sorted, got)) == sorted(map(sorted, want))
+    assert pipe.dcorr_transform.skips == {"no_gt": 1}
+    nogt = _fake_dataset(tmp_path / "nogt", samples[3:])
+    with pytest.raises(LoaderStarved, match="--pretrain-on gt needs GT labels"):
+        list(make_pipeline(LoaderConf(shards=(str(nogt),), mode="pretrain", pretrain_on="gt", resampled=True)))
+
+
+def test_finetune_init_must_fit_the_checkpoint(shards, tmp_path):
+    pre = tmp_path / "pre"
+    dcorr("pretrain", "--shards", str(shards["train"]), "--out", str(pre), "--preset", "tiny", "--steps", "2",
+          "--channels", "8", "--quiet")
+    ck = str(pre / "last.ckpt")
+    common = ["--shards", str(shards["train"]), "--preset", "tiny", "--steps", "1", "--init", ck]
+    p = dcorr("finetune", *common, "--out", str(tmp_path / "ft"))
+    assert "loaded" in p.stdout and "encoder tensors" in p.stdout
+    n_loaded, n_want = (int(x) for x in p.stdout.split("loaded ")[1].split(" ")[0].split("/"))
+    assert n_loaded == n_want > 20  # the architecture came from the checkpoint: C = 8, every tensor
+    assert load_checkpoint(tmp_path / "ft" / "last.ckpt")["config"]["pruner"]["channels"] == 8
+    bad = dcorr("finetune", *common, "--channels", "32", "--out", str(tmp_path / "ft2"), check=False)
+    assert bad.returncode == 2 and "trained with channels 8; --channels 32 conflicts" in bad.stderr
+    assert len(bad.stderr.strip().splitlines()) == 1
+
+
+def test_eval_refuses_training_frames_and_flags_shared_scenes(shards, tmp_path):
+    ft = tmp_path / "ft"
+    dcorr("finetune", "--shards", str(shards["train"]), "--out", str(ft), "--preset", "tiny", "--steps", "1", "--quiet")
+    ck = str(ft / "last.ckpt")
+    p = dcorr("eval", "--shards", str(shards["train"]), "--checkpoint", ck, check=False)
+    assert p.returncode == 2 and "refusing to evaluate" in p.stderr and "also training frames" in p.stderr
+    rep = json.loads(dcorr("eval", "--shards", str(shards["held"]), "--checkpoint", ck, "--json").stdout)
+    assert "shares 1 scene(s) with training: synthetic:small" in rep["overlap"]  # other trajectory, same scene
+    assert rep["overall"]["n_pairs"] == len(rep["pairs"]) > 0
