@@ -15,7 +15,8 @@ import subprocess
 import sys
 import time
 
-ENCODERS = ["corrformer-small", "corrformer-base", "clnet"]
+# ":cross" = --interaction cross (the paper's row (d), dcorr's encoder before Eq. 9)
+ENCODERS = ["corrformer-small", "corrformer-base", "clnet", "corrformer-small:cross"]
 PAPER_MS = {"corrformer-small": 27, "corrformer-base": 41, "clnet": 16}  # RTX 3090, N = 2000
 
 
@@ -27,7 +28,8 @@ def one(encoder: str, batch: int, n: int, repeats: int, device: str, backward: b
 
     torch.set_num_threads(threads)
     torch.manual_seed(0)
-    model = Pruner(PrunerConf(encoder=encoder)).to(device)
+    name, _, inter = encoder.partition(":")
+    model = Pruner(PrunerConf(encoder=name, interaction=inter or "shared")).to(device)
     model.train(backward)
     x = (torch.rand(batch, n, 4, device=device) - 0.5)
     d = torch.rand(batch, n, device=device) * 2e-4
@@ -68,7 +70,7 @@ def main() -> None:
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.child:  # one measurement in a fresh process
-        enc, b, dev, bw = a.child.split(":")
+        enc, b, dev, bw = a.child.split("|")
         print(json.dumps(one(enc, int(b), a.n, a.repeats, dev, bw == "1", a.threads)))
         return
     import torch
@@ -80,7 +82,7 @@ def main() -> None:
             for bw in (False, True):
                 res = {}
                 for enc in ENCODERS:
-                    cmd = [sys.executable, __file__, "--child", f"{enc}:{b}:{dev}:{int(bw)}", "--n", str(a.n),
+                    cmd = [sys.executable, __file__, "--child", f"{enc}|{b}|{dev}|{int(bw)}", "--n", str(a.n),
                            "--repeats", str(a.repeats), "--threads", str(a.threads)]
                     out = subprocess.run(cmd, capture_output=True, text=True)
                     if out.returncode != 0:  # e.g. killed for memory

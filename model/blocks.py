@@ -91,9 +91,11 @@ class GraphAttention(nn.Module):
         idx = knn(f, self.k).reshape(B, 1, N * self.k).expand(B, C, N * self.k)
         g = centre.unsqueeze(-1) - torch.gather(other, 2, idx).view(B, C, N, self.k)
         g = self.norm(g)
-        g = g + g * torch.sigmoid(self.slot_gate(self._pool(g, 1).transpose(1, 3)).transpose(1, 3))
-        g = g + g * torch.sigmoid(self.nb_gate(self._pool(g, 2)))
-        return g + g * torch.sigmoid(self.ch_gate(self._pool(g, 3)))
+        # residual gates g + g·σ(s), written g·(1 + σ(s)): one (B, C, N, k) product per gate instead of
+        # a product and a sum (the gates are small; the edge tensor is what costs memory and time)
+        g = g * (1 + torch.sigmoid(self.slot_gate(self._pool(g, 1).transpose(1, 3)).transpose(1, 3)))
+        g = g * (1 + torch.sigmoid(self.nb_gate(self._pool(g, 2))))
+        return g * (1 + torch.sigmoid(self.ch_gate(self._pool(g, 3))))
 
 
 class AnnularConv(nn.Module):

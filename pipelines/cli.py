@@ -15,7 +15,7 @@ import typer
 
 from .app import app, fail, main
 from .build import BuildConf, ExecConf
-from .options import collect, typer_parameter
+from .options import collect, shown_default, typer_parameter
 
 BUILD_OPTIONS = [o for o in collect(BuildConf) if o.cli]
 EXEC_OPTIONS = collect(ExecConf)
@@ -23,10 +23,8 @@ DEFAULT_SOURCE = "synthetic:default"
 
 
 def _shown(o) -> str:
-    d = o.default
-    if isinstance(d, tuple):
-        d = ",".join(map(str, d)) if o.kind == "ints" else f"{d[0]:g}:{d[1]:g}"
-    return "" if d is None or d == "" else f" (default {d})"
+    d = shown_default(o)
+    return "" if d in ("none", '""') else f" (default {d})"
 
 
 def build(**kw):

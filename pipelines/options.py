@@ -169,10 +169,16 @@ def typer_parameter(opt: Option, default=inspect.Parameter.empty, help_suffix: s
     return inspect.Parameter(opt.key, inspect.Parameter.KEYWORD_ONLY, default=shown, annotation=ann)
 
 
+def shown_default(o: Option) -> str:
+    d = o.default
+    if isinstance(d, tuple):
+        return ",".join(map(str, d)) if o.kind == "ints" else f"{d[0]:g}:{d[1]:g}"
+    return "none" if d is None else ('""' if d == "" else f"{d:g}" if isinstance(d, float) else str(d))
+
+
 def table(options: list[Option]) -> str:
-    """A Markdown table of the options (README / docs are generated from this)."""
+    """A Markdown table of the options (README.md's tables are this, checked by a test)."""
     rows = ["| option | default | meaning |", "|---|---|---|"]
     for o in options:
-        d = o.default if not isinstance(o.default, tuple) else ",".join(map(str, o.default))
-        rows.append(f"| `{o.flag}` | {'none' if d is None else d} | {o.help} |")
+        rows.append(f"| `{o.flag}` | {shown_default(o)} | {o.help.replace('|', chr(92) + '|')} |")
     return "\n".join(rows)

@@ -117,3 +117,13 @@ def test_build_flags_and_spec_keys_come_from_the_dataclasses():
             assert o.flag in text, o.flag
     assert "(default 2000)" in text and "(default 1600)" in text  # num_corr, resize: from the fields
     assert dataclasses.fields(BuildConf)  # (a frozen dataclass tree)
+
+
+def test_readme_option_tables_are_the_generated_ones():
+    from dcorr.pipelines.build import BuildConf, ExecConf
+    from dcorr.pipelines.options import collect, table
+
+    text = (REPO / "README.md").read_text()
+    for name, cls in (("build-options", BuildConf), ("exec-options", ExecConf)):
+        body = text.split(f"<!-- {name}:start -->\n")[1].split(f"\n<!-- {name}:end -->")[0]
+        assert body == table(collect(cls)), f"README's {name} table is stale: regenerate it from the dataclasses"
