@@ -22,7 +22,8 @@ import torch
 def loader_rate(shards, mode: str, n: int, batch: int, batches: int) -> float:
     from dcorr.model.data import LoaderConf, make_pipeline
 
-    pipe = make_pipeline(LoaderConf(shards=tuple(shards), mode=mode, n=n, batch=batch, epoch_batches=batches + 2))
+    size = {"num_kept": n} if mode == "pretrain" else {"num_corr": n}
+    pipe = make_pipeline(LoaderConf(shards=tuple(shards), mode=mode, batch=batch, epoch_batches=batches + 2, **size))
     it = iter(pipe)
     next(it)  # open the first shard
     t = time.perf_counter()
@@ -46,7 +47,8 @@ def step_rate(kind: str, n: int, batch: int, steps: int) -> float:
             loss = model(x)["loss"]
         else:
             out = model(x)
-            loss = classification_loss(out["logits"], out["indices"], d) + essential_loss(out["e_hat"], x[:, :400])
+            E = torch.eye(3).expand(x.shape[0], 3, 3)
+            loss = classification_loss(out["logits"], out["indices"], d) + essential_loss(out["e_hat"], x[:, :400], E)
         opt.zero_grad()
         loss.backward()
         opt.step()

@@ -19,7 +19,7 @@ import numpy as np
 
 from dcorr.datagen import labels, weights
 from dcorr.datagen.frames import make_frame
-from dcorr.datagen.matchers import MatcherConf, make_matcher
+from dcorr.datagen.matchers import MatcherConf, Runtime, make_matcher
 
 MATCHERS = ["sift-nn", "sift-ratio", "xfeat-lighterglue", "lightglue-disk", "lightglue-aliked", "loftr-outdoor"]
 
@@ -52,7 +52,7 @@ def load_pairs(data: Path, n: int):
 
 
 def time_matcher(name: str, pairs, device: str):
-    m = make_matcher(MatcherConf(name=name, device=device))
+    m = make_matcher(MatcherConf(name=name), Runtime(device=device))
     m.match(*(m.features(f) for f in pairs[0][0]))  # warm-up (model load, allocator)
     ratios, counts, t0 = [], [], time.perf_counter()
     for fr, gt in pairs:

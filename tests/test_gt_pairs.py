@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from dcorr.datagen.sources import synthetic
-from helpers import dcorr, manifest, read_samples
+from helpers import dcorr, manifest, read_samples, rot_to_quat
 
 
 def _look_at(c: np.ndarray, target: np.ndarray) -> np.ndarray:
@@ -125,14 +125,6 @@ def test_overlap_pairs_need_depth_and_poses(plane_video, tmp_path):
     assert row["status"] == "error" and "--pairs overlap needs poses and depth" in row["error"]
 
 
-def _rot_to_quat(R: np.ndarray) -> np.ndarray:
-    w = np.sqrt(max(0.0, 1 + R[0, 0] + R[1, 1] + R[2, 2])) / 2
-    x = np.copysign(np.sqrt(max(0.0, 1 + R[0, 0] - R[1, 1] - R[2, 2])) / 2, R[2, 1] - R[1, 2])
-    y = np.copysign(np.sqrt(max(0.0, 1 - R[0, 0] + R[1, 1] - R[2, 2])) / 2, R[0, 2] - R[2, 0])
-    z = np.copysign(np.sqrt(max(0.0, 1 - R[0, 0] - R[1, 1] + R[2, 2])) / 2, R[1, 0] - R[0, 1])
-    return np.array([w, x, y, z])
-
-
 def _megadepth_scene(root: Path, scene: str, name: str, frames: list[int]) -> dict:
     """A MegaDepth-shaped scene from a synthetic one: undistorted COLMAP text model (PINHOLE), images,
     h5 depth maps; 3-D points lifted from every frame's depth and observed where they are visible."""
@@ -173,7 +165,7 @@ def _megadepth_scene(root: Path, scene: str, name: str, frames: list[int]) -> di
     (sfm / "sparse" / "cameras.txt").write_text(cam)
     lines, tracks = [], {}
     for iid, k in enumerate(frames, start=1):
-        qw, qx, qy, qz = _rot_to_quat(poses[k][:3, :3])
+        qw, qx, qy, qz = rot_to_quat(poses[k][:3, :3])
         t = poses[k][:3, 3]
         lines.append(f"{iid} {qw} {qx} {qy} {qz} {t[0]} {t[1]} {t[2]} 1 im{k:03d}.jpg")
         ids, q = seen[k]

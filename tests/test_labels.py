@@ -13,7 +13,7 @@ import pytest
 
 from dcorr.datagen import labels
 from dcorr.datagen.sources import synthetic
-from helpers import dcorr, read_samples
+from helpers import dcorr, read_samples, rot_to_quat
 
 
 def rows(root: Path) -> list[dict]:
@@ -112,14 +112,6 @@ def test_synthetic_build_gt_matches_homography_on_the_plane_scene(tmp_path):
         assert r[key]["label_kind"] == "reprojection" and r[key]["n_labelled"] == lab.sum()
 
 
-def _rot_to_quat(R: np.ndarray) -> np.ndarray:
-    w = np.sqrt(max(0.0, 1 + R[0, 0] + R[1, 1] + R[2, 2])) / 2
-    x = np.copysign(np.sqrt(max(0.0, 1 + R[0, 0] - R[1, 1] - R[2, 2])) / 2, R[2, 1] - R[1, 2])
-    y = np.copysign(np.sqrt(max(0.0, 1 - R[0, 0] + R[1, 1] - R[2, 2])) / 2, R[0, 2] - R[2, 0])
-    z = np.copysign(np.sqrt(max(0.0, 1 - R[0, 0] - R[1, 1] + R[2, 2])) / 2, R[1, 0] - R[0, 1])
-    return np.array([x, y, z, w])
-
-
 @pytest.mark.slow
 def test_tum_and_scannet_imports_agree_with_the_synthetic_source(tmp_path):
     sc = synthetic.SCENES["default"]
@@ -145,7 +137,8 @@ def test_tum_and_scannet_imports_agree_with_the_synthetic_source(tmp_path):
         rgb_txt.append(f"{t:.6f} rgb/{t:.6f}.png")
         depth_txt.append(f"{t:.6f} depth/{t:.6f}.png")
         T_wc = np.linalg.inv(T)
-        gt_txt.append(f"{t:.6f} " + " ".join(f"{v:.9f}" for v in [*T_wc[:3, 3], *_rot_to_quat(T_wc[:3, :3])]))
+        q_xyzw = rot_to_quat(T_wc[:3, :3])[[1, 2, 3, 0]]  # TUM lists qx qy qz qw
+        gt_txt.append(f"{t:.6f} " + " ".join(f"{v:.9f}" for v in [*T_wc[:3, 3], *q_xyzw]))
         cv2.imwrite(str(scan / "color" / f"{k}.jpg"), img[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 100])
         small = cv2.resize(np.nan_to_num(depth), (sc.width // 2, sc.height // 2), interpolation=cv2.INTER_NEAREST)
         cv2.imwrite(str(scan / "depth" / f"{k}.png"), (small * 1000).astype(np.uint16))
