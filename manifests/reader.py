@@ -156,9 +156,12 @@ class Dataset:
         return files
 
     def done_units(self) -> set[str]:
-        files, covered = self._compacted()
-        return covered | {p.stem for p in self.layout.manifests.glob("*.parquet")
-                          if not p.name.startswith(COMPACT_PREFIX)} if self.layout.manifests.is_dir() else set()
+        """Units with a committed manifest (their own file, or listed in a compacted one)."""
+        if not self.layout.manifests.is_dir():
+            return set()
+        _, covered = self._compacted()
+        own = {p.stem for p in self.layout.manifests.glob("*.parquet") if not p.name.startswith(COMPACT_PREFIX)}
+        return covered | own
 
     def manifests(self, columns: list[str] | None = None, filter=None) -> pa.Table:
         """All rows (or the given columns / filter). Older manifests lacking a column read it as null."""

@@ -23,6 +23,7 @@ from dcorr.manifests.layout import LOCK, OWN, DatasetError, Layout, hold, unit_n
 from dcorr.manifests.reader import Dataset, summary_doc
 
 from . import distribute
+from .out_dir import check_config as _check_config, prepare_out
 
 COMPACT_AT = 256  # unit manifests at the end of a build before they are compacted into few files
 
@@ -213,53 +214,6 @@ def _sfm_source(spec: SourceSpec, sid: str, out: Path, conf: BuildConf, quiet: b
                                    seed=conf.unit.seed)
     write_json(done, {**stats, "model": str(model), "images_dir": str(images)})
     return SourceSpec("colmap", str(model), (str(images),))
-
-
-def _check_config(out: Path, conf: BuildConf | Mixture) -> None:
-    meta = Layout(out).dataset_json
-    if meta.exists():
-        try:
-            old = json.loads(meta.read_text()).get("config")
-        except (ValueError, AttributeError):
-            raise BuildError(f"{meta}: not a readable dataset.json; use a new --out") from None
-        if old != json.loads(json.dumps(conf.to_json())):
-            raise BuildError(f"{out} holds a dataset built with a different config; use a new --out or --overwrite")
-
-
-def _local_sources(specs: list[SourceSpec], given: tuple[str, ...] = ()) -> list[Path]:
-    """Every local path a build reads: the --source arguments themselves (a folder, not only its
-    videos) and what they expanded to."""
-    paths = [Path(g).resolve() for g in given if Path(g).exists()]
-    for s in specs:
-        if s.kind in ("video", "images", "posed", "colmap", "invalid"):
-            paths.append(Path(s.path).resolve())
-            paths += [Path(f).resolve() for f in s.files if s.kind == "colmap"]
-    return paths
-
-
-def prepare_out(out: Path, specs: list[SourceSpec], overwrite: bool, given: tuple[str, ...] = ()) -> None:
-    """Refuse an --out that would mix with or destroy user data (overlapping a source, a foreign
-    folder); create it. --overwrite itself happens later, under the build lock."""
-    target = out.resolve()
-    for src in _local_sources(specs, given):
-        if target == src or src.is_relative_to(target) or target.is_relative_to(src):
-            raise BuildError(f"--out {out} overlaps the source {src}: dcorr never writes into or around its inputs")
-    if out.exists() and not out.is_dir():
-        raise BuildError(f"--out {out} exists and is not a folder")
-    lay = Layout(out)
-    foreign = lay.foreign() if out.is_dir() else []
-    if foreign or (out.is_dir() and any(out.iterdir())):
-        if foreign and not lay.is_dataset() and not lay.manifests.is_dir():
-            raise BuildError(f"--out {out} is not empty and not a dcorr dataset (holds {', '.join(foreign[:5])}"
-                             f"{' …' if len(foreign) > 5 else ''}); use an empty or new folder")
-        if overwrite and foreign:
-            raise BuildError(f"--overwrite: {out} holds files dcorr did not write ({', '.join(foreign[:5])}"
-                             f"{' …' if len(foreign) > 5 else ''}); remove them yourself or use a new --out")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        lay.lock.touch()  # the lock file doubles as the write test
-    except OSError as e:
-        raise BuildError(f"--out {out}: cannot write there ({e.strerror or e})") from None
 
 
 def main(conf: BuildConf | Mixture, out: Path, workers: int | None = None, overwrite: bool = False,

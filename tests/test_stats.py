@@ -69,6 +69,18 @@ def test_stats_cli_json_and_plot(manifest_dir, tmp_path):
     rep = json.loads(p.stdout)
     assert rep["by"] == ["matcher", "source"] and len(rep["groups"]) == 6
     assert rep["overall"]["pairs_attempted"] == 120  # the same dataset twice: compared side by side
+
+    def floats(x):
+        if isinstance(x, float):
+            yield x
+        elif isinstance(x, dict):
+            for v in x.values():
+                yield from floats(v)
+        elif isinstance(x, list):
+            for v in x:
+                yield from floats(v)
+
+    assert all(round(v, 4) == v for v in floats(rep))  # no float32 noise (0.6815000176429749) in JSON
     img = cv2.imread(str(png))
     assert img is not None and img.shape[0] > 200 and img.std() > 5
     assert "overall" in dcorr("stats", str(root)).stdout
@@ -138,3 +150,18 @@ def test_show_falls_back_to_blank_canvases(plane_video, tmp_path):
     assert red > 0 and green > 0  # no GT: kept green, rejected red
     assert np.all(img[44:] == (235, 235, 235), -1).mean() > 0.3
     assert dcorr("show", str(ds2), "nokey", check=False).returncode == 2
+
+
+def test_stats_names_sources_relative_and_empty_domains(tmp_path):
+    from dcorr.manifests.codec import table
+
+    (tmp_path / "manifests").mkdir()
+    rows = [{"pair_key": f"k{i}", "source": f"/data/videos/{'in' if i % 2 else 'out'}door/clip{i % 3}.mp4",
+             "domain": "", "matcher": "sift-nn", "status": "ok", "n_putative": 100, "n_kept": 50} for i in range(6)]
+    pq.write_table(table(rows), tmp_path / "manifests" / "a.parquet")
+    rep = json.loads(dcorr("stats", str(tmp_path), "--by", "source,domain", "--json").stdout)
+    assert rep["source_prefix"] == "/data/videos"
+    assert {g["key"]["source"] for g in rep["groups"]} == {f"{d}door/clip{k}.mp4" for d, k in
+                                                          (("out", 0), ("in", 1), ("out", 2), ("in", 0), ("out", 1),
+                                                           ("in", 2))}
+    assert {g["key"]["domain"] for g in rep["groups"]} == {"-"}
