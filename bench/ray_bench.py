@@ -1,6 +1,6 @@
 """The same SIFT build (a 300-frame video of synthetic:default) on one machine: local pool with 1 and
-N workers, Ray with N and 1 CPUs, in one
-run (N = all cores). Ray runs on a cluster started once (`ray start --head`), as on a real cluster;
+N workers, Ray with N and 1 CPUs, in one run (N = all cores; the 1-CPU runs, driver and cluster,
+pinned to one core with `taskset`). Ray runs on a cluster started once (`ray start --head`), as on a real cluster;
 its cold start is timed separately. Also: Ray's per-unit scheduling overhead (no-op tasks) and what
 1 M pairs would cost on 64 cores at the measured per-core rate.
 
@@ -22,19 +22,26 @@ from pathlib import Path
 BIN = Path(sys.executable).parent
 
 
-def build(out: Path, args: list[str]) -> float:
+# 1-CPU runs are pinned to one core: unpinned, OpenCV / FFmpeg / BLAS helper threads and Ray's own
+# processes spill onto the idle cores and the "1" baseline is not one core (seen: 149 % CPU).
+PIN = ["taskset", "-c", "0"] if shutil.which("taskset") else []
+
+
+def build(out: Path, args: list[str], pin: bool = False) -> float:
     t = time.perf_counter()
     subprocess.run(
-        [str(BIN / "dcorr"), "build", "--out", str(out), "--quiet", *args], check=True, stdout=subprocess.DEVNULL
+        [*(PIN if pin else []), str(BIN / "dcorr"), "build", "--out", str(out), "--quiet", *args], check=True,
+        stdout=subprocess.DEVNULL,
     )
     return time.perf_counter() - t
 
 
-def ray_cluster(cpus: int, tmp: Path) -> float:
+def ray_cluster(cpus: int, tmp: Path, pin: bool = False) -> float:
     subprocess.run([str(BIN / "ray"), "stop", "--force"], capture_output=True)
     t = time.perf_counter()
     subprocess.run(
-        [str(BIN / "ray"), "start", "--head", f"--num-cpus={cpus}", "--include-dashboard=false", f"--temp-dir={tmp}"],
+        [*(PIN if pin else []), str(BIN / "ray"), "start", "--head", f"--num-cpus={cpus}",
+         "--include-dashboard=false", f"--temp-dir={tmp}"],
         check=True,
         capture_output=True,
     )
@@ -78,7 +85,7 @@ def main() -> None:
         "sift-nn",
     ]
     rows = []
-    t_l1 = build(tmp / "l1", [*src, "--workers", "1"])
+    t_l1 = build(tmp / "l1", [*src, "--workers", "1"], pin=True)
     t_ln = build(tmp / "ln", [*src, "--workers", str(n)])
 
     from dcorr.manifests.layout import Layout
@@ -88,26 +95,26 @@ def main() -> None:
     cold = ray_cluster(n, tmp / "ray-n")
     t_rn = build(tmp / "rn", [*src, "--executor", "ray", "--ray-address", "auto"])
     ov = overhead_ms()
-    ray_cluster(1, tmp / "ray-1")
-    t_r1 = build(tmp / "r1", [*src, "--executor", "ray", "--ray-address", "auto"])
+    ray_cluster(1, tmp / "ray-1", pin=True)
+    t_r1 = build(tmp / "r1", [*src, "--executor", "ray", "--ray-address", "auto"], pin=True)
     subprocess.run([str(BIN / "ray"), "stop", "--force"], capture_output=True)
     same = all(
         Layout(tmp / "rn").shard(p.name).read_bytes() == p.read_bytes() for p in Layout(tmp / "l1").shard_files()
     )
     for name, t in (
-        ("local, 1 worker", t_l1),
+        ("local, 1 worker, 1 core", t_l1),
         (f"local, {n} workers", t_ln),
         (f"ray, {n} CPUs", t_rn),
-        ("ray, 1 CPU", t_r1),
+        ("ray, 1 CPU, 1 core", t_r1),
     ):
         rows.append((name, t, pairs / t))
     print(
         f"\nsynthetic:default as a 300-frame video, stride {a.stride}: {pairs} pairs in {units} units of ≤ "
         f"{a.unit_pairs}; {n} cores"
     )
-    print(f"{'run':22} {'s':>8} {'pairs/s':>9}")
+    print(f"{'run':26} {'s':>8} {'pairs/s':>9}")
     for name, t, r in rows:
-        print(f"{name:22} {t:8.2f} {r:9.2f}")
+        print(f"{name:26} {t:8.2f} {r:9.2f}")
     print(f"ray(N) / local(N) = {t_ln / t_rn:.2f}   (target ≥ 0.9)")
     print(f"ray(N) / ray(1)   = {t_r1 / t_rn:.2f}   (target ≥ {0.9 * n:.1f} = 0.9 × N)")
     print(f"local(N) / local(1) = {t_l1 / t_ln:.2f}")

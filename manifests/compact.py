@@ -21,6 +21,12 @@ from .reader import Dataset
 from .schema import MANIFEST_SCHEMA
 
 GROUP = 1024  # units per compacted file
+COMPACT_AT = 256  # unit manifests a build leaves before it compacts them (and `stats` suggests it)
+
+
+def uncompacted(root: str | Path) -> int:
+    """Unit manifest files not yet merged into a compacted file."""
+    return len(Dataset(root).manifest_files()) - len(Dataset(root)._compacted()[0])
 
 
 def compact(root: str | Path, min_files: int = 1, group: int = GROUP) -> dict:

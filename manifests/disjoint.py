@@ -38,7 +38,8 @@ def _index(roots) -> tuple[set, set] | None:
     for r in roots:
         try:
             ds = Dataset(Path(r))
-            t = ds.manifests(["source_kind", "source", "frame0", "frame1"], filter=pads.field("status") == "ok")
+            t = ds.manifests(["source_kind", "source", "frame0", "frame1"], filter=pads.field("status") == "ok",
+                             filter_on=["status"])
         except DatasetError:
             return None
         seed = ds.doc.get("seed")

@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import re
 import tarfile
+from concurrent.futures import ThreadPoolExecutor
 from functools import cached_property
 from pathlib import Path
 from typing import Iterator
@@ -26,6 +27,9 @@ from .layout import COMPACT_PREFIX, KEY_RE, SHARDS, DatasetError, Layout, source
 from .schema import MANIFEST_SCHEMA
 
 MAX_MEMBER = 64 << 20  # bytes; a 2000-match corr.npy is 32 KB
+# Unit manifests are ~8 KB: per-file overhead, not bytes, dominates. Plain per-file reads on a few
+# threads beat a pyarrow.dataset scan over 20 000 fragments (7.6 s / 0.6 GB against 10.9 s / 2 GB).
+READ_THREADS = 4
 _SCHEME = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]+:")
 
 
@@ -163,14 +167,28 @@ class Dataset:
         own = {p.stem for p in self.layout.manifests.glob("*.parquet") if not p.name.startswith(COMPACT_PREFIX)}
         return covered | own
 
-    def manifests(self, columns: list[str] | None = None, filter=None) -> pa.Table:
-        """All rows (or the given columns / filter). Older manifests lacking a column read it as null."""
+    def manifests(self, columns: list[str] | None = None, filter=None, filter_on: list[str] | None = None) -> pa.Table:
+        """All rows (or the given columns / rows matching a pyarrow.dataset `filter`, which reads the
+        columns `filter_on`: all when not given), one chunk per column. Older manifests lacking a
+        column read it as null."""
         files = self.manifest_files()
         if not files:
             raise DatasetError(f"no manifests yet in {self.root}: the build has not committed a unit")
+        if columns is None or (filter is not None and filter_on is None):
+            names = list(MANIFEST_SCHEMA.names)
+        else:
+            names = list(dict.fromkeys([*columns, *(filter_on or [])]))
+        unknown = [n for n in names if n not in MANIFEST_SCHEMA.names]
+        if unknown:
+            raise DatasetError(f"{self.root}: not manifest columns: {', '.join(unknown)}")
         try:
-            d = pads.dataset([str(f) for f in files], format="parquet", schema=MANIFEST_SCHEMA)
-            return d.to_table(columns=columns, filter=filter)
+            schema = pa.schema([MANIFEST_SCHEMA.field(n) for n in names])
+            with ThreadPoolExecutor(min(READ_THREADS, len(files))) as ex:
+                parts = list(ex.map(lambda f: _read_manifest(f, names, schema), files))
+            tab = pa.concat_tables(parts).combine_chunks()
+            if filter is not None:
+                tab = tab.filter(filter)
+            return tab if columns is None else tab.select(columns)
         except (pa.ArrowInvalid, pa.ArrowTypeError, pa.ArrowNotImplementedError, OSError) as e:
             msg = str(e).strip().splitlines()[0][:300]
             why = f"a manifest does not match dcorr's schema or is unreadable ({msg})"
@@ -181,7 +199,7 @@ class Dataset:
 
     def shard_counts(self) -> dict[str, int]:
         """Shard file name → ok pairs in it."""
-        t = self.manifests(["shard"], filter=pads.field("status") == "ok")
+        t = self.manifests(["shard"], filter=pads.field("status") == "ok", filter_on=["status"])
         counts: dict[str, int] = {}
         for name in t["shard"].to_pylist():
             counts[name] = counts.get(name, 0) + 1
@@ -194,7 +212,8 @@ class Dataset:
 
     def sample(self, key: str) -> dict:
         """One decoded sample by pair key (KeyError with the reason when there is none)."""
-        t = self.manifests(["pair_key", "shard", "status"], filter=pads.field("pair_key") == key).to_pylist()
+        t = self.manifests(["pair_key", "shard", "status"], filter=pads.field("pair_key") == key,
+                           filter_on=[]).to_pylist()
         if not t:
             raise KeyError(f"{key}: not in {self.layout.manifests}")
         if t[0]["status"] != "ok":
@@ -206,6 +225,18 @@ class Dataset:
             if raw["__key__"] == key:
                 return codec.decode_sample(raw)
         raise KeyError(f"{key}: not found in {path}")
+
+
+def _read_manifest(path: Path, names: list[str], schema: pa.Schema) -> pa.Table:
+    """`names` of one manifest file as `schema` (the manifest schema's fields; missing columns →
+    nulls). The common case, a file written by this version, costs one read and one compare."""
+    t = pq.ParquetFile(path).read(columns=names, use_threads=False)  # absent names are left out
+    if t.schema.names != names:  # an older manifest lacks a column
+        for n in names:
+            if n not in t.schema.names:
+                t = t.append_column(schema.field(n), pa.nulls(len(t), schema.field(n).type))
+        t = t.select(names)
+    return t if t.schema.equals(schema) else t.cast(schema)
 
 
 def open_dataset(root: str | Path) -> Dataset:

@@ -99,7 +99,8 @@ def select(roots: list[str | Path], sel: Selection) -> pa.Table:
             if hi is not None:
                 expr &= col <= hi
         cols = ["pair_key", "shard", "domain", "matcher", "source", "outlier_ratio_gt", "outlier_ratio_est"]
-        t = dset.manifests(cols, filter=expr)
+        used = ["status", *(k for k, _ in sel.sets), *(RANGE_FIELDS[k] for k, _, _ in sel.ranges)]
+        t = dset.manifests(cols, filter=expr, filter_on=used)
         tables.append(t.append_column("root", pa.array([str(root.resolve())] * len(t), pa.string())))
     t = pa.concat_tables(tables) if tables else pa.table({})
     if sel.count is not None and len(t) > sel.count:

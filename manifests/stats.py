@@ -40,13 +40,14 @@ STATS_KEYS = {
 
 
 def _relative_sources(t: pa.Table) -> tuple[pa.Table, str]:
-    vals = t["source"].to_pylist()
+    enc = t["source"].combine_chunks().dictionary_encode()  # a few sources, many rows: work on the few
+    vals = enc.dictionary.to_pylist()
     absolute = sorted({v for v in vals if v and os.path.isabs(v)})
     if not absolute:
         return t, ""
     prefix = os.path.commonpath(absolute) if len(absolute) > 1 else os.path.dirname(absolute[0])
-    rel = [os.path.relpath(v, prefix) if v and os.path.isabs(v) else v for v in vals]
-    return t.set_column(t.schema.get_field_index("source"), "source", pa.array(rel, pa.string())), prefix
+    rel = pa.array([os.path.relpath(v, prefix) if v and os.path.isabs(v) else v for v in vals], pa.string())
+    return t.set_column(t.schema.get_field_index("source"), "source", rel.take(enc.indices)), prefix
 
 
 def load(roots: list[Path]) -> pa.Table:

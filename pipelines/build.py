@@ -25,7 +25,6 @@ from dcorr.manifests.reader import Dataset, summary_doc
 from . import distribute
 from .out_dir import check_config as _check_config, prepare_out
 
-COMPACT_AT = 256  # unit manifests at the end of a build before they are compacted into few files
 
 
 @dataclass(frozen=True)
@@ -224,6 +223,10 @@ def main(conf: BuildConf | Mixture, out: Path, workers: int | None = None, overw
     parts = tuple(validate(p) for p in (conf.parts if isinstance(conf, Mixture) else (conf,)))
     conf = Mixture(parts) if isinstance(conf, Mixture) else parts[0]
     _check_device(ex.device)
+    if ex.executor == "ray":  # a missing extra is a failed start: before anything is written
+        from .ray_executor import import_ray
+
+        import_ray()
     out = Path(out)
     part_specs = [discover(list(p.sources)) for p in parts]  # a missing source stops here, before any write
     prepare_out(out, [s for specs in part_specs for s in specs], overwrite, tuple(x for p in parts for x in p.sources))
@@ -270,7 +273,7 @@ def _build(conf, parts, part_specs, out: Path, ex: ExecConf, quiet: bool) -> dic
         raise distribute.Interrupted(
             f"interrupted: {n} units committed in {out}; re-run the same command to resume") from None
     shutil.rmtree(lay.tmp, ignore_errors=True)
-    from dcorr.manifests.compact import compact
+    from dcorr.manifests.compact import COMPACT_AT, compact
 
     compact(out, min_files=COMPACT_AT)
     return _write_dataset_json(out, conf, done=True, weights=weights, execution=ex)

@@ -130,6 +130,16 @@ def stats(
     st.render(rep, roots)
     if plot:
         typer.echo(f"plot: {plot}")
+    _suggest_compact(roots)
+
+
+def _suggest_compact(roots: list[Path]) -> None:
+    from dcorr.manifests.compact import COMPACT_AT, uncompacted
+
+    for r in roots:
+        if (n := uncompacted(r)) >= COMPACT_AT:
+            typer.echo(f"note: {r} has {n} unit manifests not compacted (an unfinished build?): "
+                       f"`dcorr compact {r}` makes reading them ~5× faster", err=True)
 
 
 def _list(root: Path, sort, status, limit) -> None:

@@ -36,7 +36,7 @@ def _visible(marker: str) -> bool:
     return os.path.exists(marker)
 
 
-def _import_ray():
+def import_ray():
     try:
         import ray
     except ImportError:
@@ -94,7 +94,7 @@ def resources(unit_conf, ex) -> dict:
 
 def run_ray(tasks: list, out: str, ex, advance) -> None:
     """tasks: [(Unit, UnitConf)]; advance(pairs, units) after each finished unit."""
-    ray = _import_ray()
+    ray = import_ray()
     started = _start(ray, ex)
     try:
         check_shared(ray, out)

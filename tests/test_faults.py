@@ -489,3 +489,14 @@ def test_interrupt_is_one_line_and_resumable(tmp_path, sig):
     assert "Traceback" not in err and "leaked" not in err and len(err.strip().splitlines()) == 1, err
     dcorr(*args)
     assert len(manifest(out)) == 40 and dcorr("verify", str(out)).returncode == 0
+
+
+def test_executor_ray_without_ray_is_one_line_and_writes_nothing(tmp_path):
+    """Ray is an optional extra: without it, `--executor ray` names the extra and `--out` stays absent
+    (it used to be left holding an incomplete dataset.json)."""
+    out = tmp_path / "ds"
+    code = ("import sys; sys.modules['ray'] = None; from dcorr.pipelines.cli import main; "
+            f"sys.argv = ['dcorr', 'build', '--out', {str(out)!r}, '--executor', 'ray', '--quiet']; main()")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    one_line(p, 2, "--executor ray needs Ray: pip install 'dcorr[ray]'")
+    assert not out.exists()

@@ -127,3 +127,38 @@ def test_readme_option_tables_are_the_generated_ones():
     for name, cls in (("build-options", BuildConf), ("exec-options", ExecConf)):
         body = text.split(f"<!-- {name}:start -->\n")[1].split(f"\n<!-- {name}:end -->")[0]
         assert body == table(collect(cls)), f"README's {name} table is stale: regenerate it from the dataclasses"
+
+
+def test_many_unit_manifests_read_as_one_table_with_old_files_and_filters(tmp_path):
+    """Unit files are read file by file (at 20 000 files a pyarrow.dataset scan took 38 s and 3.2 GB in
+    `stats`, most of it group-bys over 20 000 chunks): values, old-schema nulls, filters, and the hint."""
+    import pyarrow as pa
+    import pyarrow.dataset as pads
+    import pyarrow.parquet as pq
+
+    from dcorr.manifests.codec import table
+    from dcorr.manifests.compact import COMPACT_AT
+    from dcorr.manifests.layout import Layout, write_json
+    from dcorr.manifests.reader import Dataset
+
+    lay = Layout(tmp_path / "ds")
+    lay.manifests.mkdir(parents=True)
+    write_json(lay.dataset_json, {"config": {}, "complete": True})
+    rows = [{"pair_key": f"s000-u{i:04d}-0", "unit": f"s000-u{i:04d}", "matcher": "sift-nn" if i % 3 else "sift-ratio",
+             "status": "ok" if i % 5 else "skipped", "n_putative": 100 + i, "n_kept": i % 50,
+             "source": f"/data/clip{i % 4}.mp4", "gate": "gt"} for i in range(COMPACT_AT)]
+    for r in rows[1:]:
+        pq.write_table(table([r]), lay.manifest(r["unit"]))
+    old = pa.table({k: [v] for k, v in rows[0].items() if k != "gate"})  # a v1 manifest: no `gate` column
+    pq.write_table(old, lay.manifest(rows[0]["unit"]))
+    t = Dataset(lay.root).manifests(["pair_key", "n_putative", "gate"])
+    assert all(t[c].num_chunks == 1 for c in t.column_names)
+    got = {k: (n, g) for k, n, g in zip(*(t[c].to_pylist() for c in ("pair_key", "n_putative", "gate")), strict=True)}
+    assert got == {r["pair_key"]: (r["n_putative"], None if r is rows[0] else "gt") for r in rows}
+    ok = Dataset(lay.root).manifests(["pair_key"], filter=pads.field("status") == "ok", filter_on=["status"])
+    assert sorted(ok["pair_key"].to_pylist()) == sorted(r["pair_key"] for r in rows if r["status"] == "ok")
+    rep = json.loads(dcorr("stats", str(lay.root), "--json").stdout)
+    assert rep["overall"]["pairs_attempted"] == COMPACT_AT
+    assert rep["overall"]["pairs_ok"] == sum(r["status"] == "ok" for r in rows)
+    hint = dcorr("stats", str(lay.root))
+    assert f"{COMPACT_AT} unit manifests not compacted" in hint.stderr and "dcorr compact" in hint.stderr
