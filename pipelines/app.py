@@ -9,9 +9,14 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_
                   help="dcorr: build, inspect and train on two-view correspondence datasets.")
 
 
+_SAID = []  # fail() has printed its line: main() adds none
+
+
 def fail(msg: str, code: int = 2):
-    """One line on stderr, then exit (2: the user's input; 1: a check that found problems)."""
+    """One line on stderr, then exit (2: the user's input; 1: a check that found problems; 130: an
+    interrupt)."""
     typer.echo(f"error: {msg}", err=True)
+    _SAID.append(code)
     raise typer.Exit(code)
 
 
@@ -25,14 +30,13 @@ def main() -> None:
     except NoArgsIsHelpError as e:
         typer.echo(e.ctx.get_help())
         sys.exit(0)
-    except tex.TyperException as e:
-        msg = e.format_message() if hasattr(e, "format_message") else str(e)
-        if type(e).__name__ == "Abort":
-            typer.echo("interrupted", err=True)
-            sys.exit(130)
-        typer.echo(f"error: {' '.join(msg.split())}", err=True)
-        sys.exit(getattr(e, "exit_code", 2) or 2)
-    except KeyboardInterrupt:
+    except (tex.Abort, KeyboardInterrupt):  # Click turns KeyboardInterrupt (SIGTERM too: entry.py) into Abort
         typer.echo("interrupted", err=True)
         sys.exit(130)
+    except tex.TyperException as e:
+        msg = e.format_message() if hasattr(e, "format_message") else str(e)
+        typer.echo(f"error: {' '.join(msg.split())}", err=True)
+        sys.exit(getattr(e, "exit_code", 2) or 2)
+    if rc == 130 and not _SAID:  # Typer returns a KeyboardInterrupt inside a command as a silent 130
+        typer.echo("interrupted", err=True)
     sys.exit(rc if isinstance(rc, int) else 0)

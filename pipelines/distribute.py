@@ -66,6 +66,46 @@ def _init_worker(q, runtime):
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
+def _start_pool(ctx, workers: int, runtime):
+    """The forkserver is started with SIGINT ignored, which it and its workers inherit: it imports
+    the worker (seconds) before it ignores SIGINT itself, and a Ctrl-C then printed its traceback."""
+    from multiprocessing import forkserver
+
+    saved = {k: os.environ.get(k) for k in ONE_THREAD}
+    os.environ.update(ONE_THREAD)  # read by the server's BLAS / OpenMP at import: one thread per worker
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        forkserver.ensure_running()
+    finally:
+        signal.signal(signal.SIGINT, old)
+    try:
+        q = ctx.Queue()
+        return ctx.Pool(workers, initializer=_init_worker, initargs=(q, runtime), maxtasksperchild=64), q
+    finally:
+        for k, v in saved.items():
+            os.environ.pop(k) if v is None else os.environ.__setitem__(k, v)
+
+
+class _held_signals:
+    """SIGINT / SIGTERM are recorded, not raised, inside the block; `raise_if_any` raises afterwards
+    (a pool killed while its workers still unpickle their queue leaves them printing tracebacks)."""
+
+    def __enter__(self):
+        self.got = []
+        self.old = {s: signal.signal(s, lambda n, _f: self.got.append(n)) for s in (signal.SIGINT, signal.SIGTERM)}
+        return self
+
+    def __exit__(self, et, ev, tb):
+        for s, h in self.old.items():
+            signal.signal(s, h)
+        if et is not None and self.got:  # e.g. the forkserver, signalled with us, died mid-start
+            raise KeyboardInterrupt from None
+
+    def raise_if_any(self) -> None:
+        if self.got:
+            raise KeyboardInterrupt
+
+
 def _run(args):
     unit, uconf, out = args
     return unit.name, run_unit(unit, uconf, out, _QUEUE.put, _RUNTIME)
@@ -96,15 +136,10 @@ def run_local(tasks: list, out: str, workers: int, advance, runtime=None) -> Non
     # pulls in torch: ~1 s per spawned process), and never inherit this process's progress thread
     ctx = mp.get_context("forkserver")
     ctx.set_forkserver_preload(["dcorr.datagen.worker"])
-    q = ctx.Queue()
-    saved = {k: os.environ.get(k) for k in ONE_THREAD}
-    os.environ.update(ONE_THREAD)  # read by the server's BLAS / OpenMP at import: one thread per worker
+    with _held_signals() as held:  # a pool half started cannot be cleaned up: hold Ctrl-C till it is up
+        pool, q = _start_pool(ctx, workers, runtime)
     try:
-        pool = ctx.Pool(workers, initializer=_init_worker, initargs=(q, runtime), maxtasksperchild=64)
-    finally:
-        for k, v in saved.items():
-            os.environ.pop(k) if v is None else os.environ.__setitem__(k, v)
-    try:
+        held.raise_if_any()  # inside the try: the pool is terminated like on any other interrupt
         pending = pool.imap_unordered(_run, [(u, uconf, out) for u, uconf in tasks])
         done = 0
         while done < len(tasks):
