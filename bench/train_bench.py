@@ -23,15 +23,7 @@ ENCODERS = ["corrformer-small", "corrformer-base", "clnet"]
 
 def _old_gates(self, x):
     """GraphAttention.forward before the fused gates (for the before/after row)."""
-    from dcorr.model.blocks import knn
-
-    B, C, N, _ = x.shape
-    f = x.view(B, C, N)
-    w = self.embed.weight.view(C, 2 * C)
-    centre = torch.einsum("oc,bcn->bon", w[:, :C] + w[:, C:], f) + self.embed.bias.view(1, C, 1)
-    other = torch.einsum("oc,bcn->bon", w[:, C:], f)
-    idx = knn(f, self.k).reshape(B, 1, N * self.k).expand(B, C, N * self.k)
-    g = self.norm(centre.unsqueeze(-1) - torch.gather(other, 2, idx).view(B, C, N, self.k))
+    g = self.edges(x)
     g = g + g * torch.sigmoid(self.slot_gate(self._pool(g, 1).transpose(1, 3)).transpose(1, 3))
     g = g + g * torch.sigmoid(self.nb_gate(self._pool(g, 2)))
     return g + g * torch.sigmoid(self.ch_gate(self._pool(g, 3)))

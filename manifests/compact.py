@@ -26,7 +26,7 @@ COMPACT_AT = 256  # unit manifests a build leaves before it compacts them (and `
 
 def uncompacted(root: str | Path) -> int:
     """Unit manifest files not yet merged into a compacted file."""
-    return len(Dataset(root).manifest_files()) - len(Dataset(root)._compacted()[0])
+    return sum(not p.name.startswith(COMPACT_PREFIX) for p in Dataset(root).manifest_files())
 
 
 def compact(root: str | Path, min_files: int = 1, group: int = GROUP) -> dict:

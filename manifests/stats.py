@@ -84,8 +84,8 @@ def _dist(t: pa.Table, col: str, keys: list[str], hist: bool) -> dict[tuple, dic
     rows = g.to_pylist() if g is not None else [{
         f"{col}_count": len(valid), f"{col}_mean": pc.mean(valid[col]).as_py(),
         f"{col}_min": pc.min(valid[col]).as_py(),
-        f"{col}_max": pc.max(valid[col]).as_py(), f"{col}_tdigest": pc.tdigest(valid[col],
-                                                                               q=list(QUANTILES)).to_pylist()}]
+        f"{col}_max": pc.max(valid[col]).as_py(),
+        f"{col}_tdigest": pc.tdigest(valid[col], q=list(QUANTILES)).to_pylist()}]
     out = {}
     for r in rows:
         q = r[f"{col}_tdigest"]
@@ -171,8 +171,8 @@ def _ok_stats(ok: pa.Table, keys: list[str], out: dict) -> None:
             else [{"n_putative_sum": pc.sum(ok["n_putative"]).as_py()}])
     for r in sums:
         out[tuple(r[c] for c in keys)]["correspondences"] = r["n_putative_sum"]
-    for col, hist in (("n_putative", False), ("n_kept", False), ("outlier_ratio_est", True), ("outlier_ratio_gt",
-                                                                                              True)):
+    dists = (("n_putative", False), ("n_kept", False), ("outlier_ratio_est", True), ("outlier_ratio_gt", True))
+    for col, hist in dists:
         for k, d in _dist(ok, col, keys, hist).items():
             out[k][col] = d
     for k, d in _means(ok, ["kept_precision_gt", "kept_recall_gt"], keys).items():
@@ -250,8 +250,8 @@ def plot(tab: pa.Table, path: Path) -> None:
     statuses = sorted({r["status"] for r in rows})
     bottom = np.zeros(len(names))
     for s in statuses:
-        v = np.array([sum(r["pair_key_count"] for r in rows if label(r["dataset"],
-                                                                     r["matcher"]) == n and r["status"] == s)
+        v = np.array([sum(r["pair_key_count"] for r in rows
+                          if label(r["dataset"], r["matcher"]) == n and r["status"] == s)
                       for n in names])
         a2.barh(names, v, left=bottom, label=s)
         bottom += v

@@ -82,15 +82,18 @@ class GraphAttention(nn.Module):
     def _pool(x: torch.Tensor, dim: int) -> torch.Tensor:
         return x.mean(dim, keepdim=True) + x.amax(dim, keepdim=True)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def edges(self, x: torch.Tensor) -> torch.Tensor:
+        """The normalised edge embedding, before the gates: (B, C, N, 1) → (B, C, N, k)."""
         B, C, N, _ = x.shape
         f = x.view(B, C, N)
         w = self.embed.weight.view(C, 2 * C)
         centre = torch.einsum("oc,bcn->bon", w[:, :C] + w[:, C:], f) + self.embed.bias.view(1, C, 1)
         other = torch.einsum("oc,bcn->bon", w[:, C:], f)
         idx = knn(f, self.k).reshape(B, 1, N * self.k).expand(B, C, N * self.k)
-        g = centre.unsqueeze(-1) - torch.gather(other, 2, idx).view(B, C, N, self.k)
-        g = self.norm(g)
+        return self.norm(centre.unsqueeze(-1) - torch.gather(other, 2, idx).view(B, C, N, self.k))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        g = self.edges(x)
         # residual gates g + g·σ(s), written g·(1 + σ(s)): one (B, C, N, k) product per gate instead of
         # a product and a sum (the gates are small; the edge tensor is what costs memory and time)
         g = g * (1 + torch.sigmoid(self.slot_gate(self._pool(g, 1).transpose(1, 3)).transpose(1, 3)))

@@ -30,7 +30,7 @@ def main() -> None:
     except NoArgsIsHelpError as e:
         typer.echo(e.ctx.get_help())
         sys.exit(0)
-    except (tex.Abort, KeyboardInterrupt):  # Click turns KeyboardInterrupt (SIGTERM too: entry.py) into Abort
+    except (tex.Abort, KeyboardInterrupt):  # Typer: EOFError → Abort; Ctrl-C outside a command stays raw
         typer.echo("interrupted", err=True)
         sys.exit(130)
     except tex.TyperException as e:

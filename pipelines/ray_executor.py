@@ -99,10 +99,11 @@ def run_ray(tasks: list, out: str, ex, advance) -> None:
     try:
         check_shared(ray, out)
         task = ray.remote(_unit_task)
+        has_gpu = bool(ray.cluster_resources().get("GPU"))  # one query, not one per unit
         refs = {}
         for u, uconf in tasks:
             opts = {**resources(uconf, ex), "max_retries": MAX_RETRIES, "retry_exceptions": False}
-            if opts.get("num_gpus") and not ray.cluster_resources().get("GPU"):
+            if opts.get("num_gpus") and not has_gpu:
                 opts.pop("num_gpus")  # a CPU-only cluster still builds (learned matchers on CPU)
             refs[task.options(**opts).remote(u, uconf, out, ex.runtime)] = u
         _wait(ray, refs, advance)
