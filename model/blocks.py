@@ -167,6 +167,23 @@ class FlowBlock(nn.Module):
         return x + self.mlp(self.norm2(x))
 
 
+class SoftmaxBlock(nn.Module):
+    """Pre-LN transformer block with exact (softmax) multi-head attention and a GELU MLP: O(N²) in
+    the tokens, but a query can attend sharply to a few keys, which a linear kernel cannot. Not the
+    paper's (its decoder is linear transformers): CorrMAE's `--decoder-attention softmax` option."""
+
+    def __init__(self, dim: int, heads: int = 4, mlp_ratio: int = 4):
+        super().__init__()
+        self.norm1, self.attn = nn.LayerNorm(dim), nn.MultiheadAttention(dim, heads, batch_first=True)
+        self.norm2 = nn.LayerNorm(dim)
+        self.mlp = nn.Sequential(nn.Linear(dim, mlp_ratio * dim), nn.GELU(), nn.Linear(mlp_ratio * dim, dim))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        h = self.norm1(x)
+        x = x + self.attn(h, h, h, need_weights=False)[0]
+        return x + self.mlp(self.norm2(x))
+
+
 def to_tokens(x: torch.Tensor) -> torch.Tensor:
     """(B, C, N, 1) → (B, N, C)."""
     return x.squeeze(-1).transpose(1, 2)
@@ -178,4 +195,4 @@ def from_tokens(t: torch.Tensor) -> torch.Tensor:
 
 
 __all__ = ["ResBlock", "knn", "graph_feature", "GraphAttention", "AnnularConv", "FlowAttention", "FlowBlock",
-           "to_tokens", "from_tokens"]
+           "SoftmaxBlock", "to_tokens", "from_tokens"]

@@ -15,8 +15,10 @@ ENCODER_NAMES = ("corrformer-small", "corrformer-base", "clnet")  # model/encode
 INTERACTIONS = ("shared", "cross")
 PRETRAIN_ON = ("kept", "gt", "all")  # and gt@R: GT-true plus GT-false putatives at input outlier ratio R
 ESS_LOSSES = ("reference", "printed")
+DECODER_ATTN = ("flow", "softmax")
+LR_SCHEDULES = ("constant", "step", "cosine")
 ENDPOINTS = ("ap", "f1", "f1_logit", "auc5", "auc10", "auc20", "auc5_ransac", "auc10_ransac", "auc20_ransac",
-             "map5", "map10", "map20")
+             "map5", "map10", "map20", "map5_ransac", "map10_ransac", "map20_ransac")
 PRE, FT, EV = ("pretrain",), ("finetune",), ("eval",)
 ARCH = ("encoder", "channels", "interaction")  # what a pre-trained encoder fixes for the pruner built on it
 MIX_RE = re.compile(r"^gt@(?P<r>0(\.\d+)?|1(\.0+)?)$")
@@ -43,7 +45,13 @@ class CorrMAEConf:
                                                      "help": "share of the set masked (paper 0.6)"})
     block_mask: bool = field(default=False, metadata={"flag": "block-mask", "off": "random-mask",
                                                       "help": "ablation: mask a block of nearest neighbours"})
-    decoder_depth: int = 1  # flow-attention blocks; fewer than the encoder's
+    decoder_depth: int = field(default=1, metadata={"flag": "decoder-depth", "min": 1, "help":
+                               "decoder blocks (paper: fewer than the encoder's L)"})
+    decoder_knn: int = field(default=0, metadata={"flag": "decoder-knn", "min": 0, "help": "mask tokens first "
+                             "attend to their K nearest visible tokens (0 = off: the paper's decoder)"})
+    decoder_attention: str = field(default="flow", metadata={"flag": "decoder-attention", "choices": DECODER_ATTN,
+                                                             "help": "flow (the paper's linear transformer) | "
+                                                             "softmax (exact attention; not the paper's)"})
     lam_dist: float = 0.1  # λ of the keypoint distribution loss
     use_dist: bool = field(default=True, metadata={"flag": "dist-loss", "help": "keypoint distribution loss"})
     shuffle_prompts: bool = field(default=False, metadata={"flag": "shuffle-prompts", "off": "true-prompts",
@@ -77,6 +85,9 @@ class LoaderConf:
                                                        "choices": PRETRAIN_ON, "help":
                              "kept (the filter's set) | gt (GT-true: CorrMAE†) | all | gt@R (GT-true + GT-false "
                              "putatives at outlier ratio R)"})
+    augment: float = field(default=0.0, metadata={"flag": "augment", "min": 0.0, "max": 1.0, "cmds": PRE, "help":
+                           "pre-training: strength S of a random similarity per image (rotation ±180·S°, scale "
+                           "2^±S/2, shift ±0.2·S) and a random swap of the images; 0 = off (not the paper's)"})
     batch: int = field(default=32, metadata={"flag": "batch", "min": 1, "help": "samples per step"})
     shuffle: int = 1000  # buffer size (0: no shuffling)
     seed: int = 0  # set from the run's seed
@@ -106,6 +117,9 @@ class TrainConf:
                                                         "help": "AdamW weight decay (fine-tuning: Adam, none)"})
     warmup: int | None = field(default=None, metadata={"flag": "warmup", "min": 1, "cmds": PRE,
                                                        "help": "warm-up steps (default 10 % of the steps)"})
+    lr_schedule: str = field(default="constant", metadata={
+        "flag": "lr-schedule", "choices": LR_SCHEDULES, "cmds": FT, "help": "fine-tuning LR: constant (paper, OANet "
+        "and CLNet code) | step (×0.1 at 80 %: CLNet's declared lr_step, unused by its train.py) | cosine"})
     ess_warmup: float = 0.04  # finetune: β = 0 for this fraction of the steps (paper: 20 k of 500 k), then ess_beta
     ess_beta: float = field(default=0.5, metadata={"flag": "ess-beta", "min": 0.0, "cmds": FT,
                                                    "help": "β after the first 4 % of steps (paper 0.5)"})
@@ -116,10 +130,12 @@ class TrainConf:
                              "CorrMAE checkpoint (its encoder, channels, interaction are used)"})
     partial_init: bool = field(default=False, metadata={"flag": "partial-init", "cmds": FT, "help":
                                "accept an --init that fills only part of the stage-1 encoder"})
-    eval_shards: tuple[str, ...] = field(default=(), metadata={"flag": "eval-shards", "cmds": FT, "kind": "strs",
-                                                               "help": "held-out shards for --eval-every"})
-    eval_every: int | None = field(default=None, metadata={"flag": "eval-every", "min": 1, "cmds": FT, "help":
-                                   "every K steps: the endpoints on --eval-shards into metrics.jsonl"})
+    eval_shards: tuple[str, ...] = field(default=(), metadata={"flag": "eval-shards", "cmds": PRE + FT, "kind": "strs",
+                                                               "help": "held-out shards (repeatable): pretrain scores "
+                                                               "its reconstruction against trivial predictors "
+                                                               "(RUN/pretrain_eval.json); finetune its endpoints"})
+    eval_every: int | None = field(default=None, metadata={"flag": "eval-every", "min": 1, "cmds": PRE + FT, "help":
+                                   "every K steps: the --eval-shards scores into metrics.jsonl (a curve)"})
     save_every: int = field(default=500, metadata={"flag": "save-every", "min": 1, "help": "checkpoint every K steps"})
     log_every: int | None = field(default=None, metadata={"flag": "log-every", "min": 1, "help":
                                   "metrics every K steps (host syncs only then; default 1 on CPU, 20 on CUDA)"})
@@ -130,6 +146,36 @@ class TrainConf:
     resume: bool = field(default=False, metadata={"flag": "resume", "help": "continue RUN/last.ckpt"})
     max_steps_this_run: int | None = None  # stop early (tests simulate an interruption)
     preset: str = ""  # the named preset these values started from (pipelines/presets.py)
+
+
+ESTIMATORS = ("opencv-usac", "opencv-ransac", "poselib")  # model/pose.py implements them
+
+
+@dataclass(frozen=True)
+class PoseConf:
+    """The robust relative-pose estimator (model/pose.py) and its threshold rule. A --protocol
+    (pipelines/benchmarks) sets all of these as the reference code of a benchmark does."""
+
+    estimator: str = field(default="opencv-usac", metadata={"flag": "estimator", "choices": ESTIMATORS, "help":
+                           "opencv-usac (MAGSAC++) | opencv-ransac (the reference protocols') | poselib "
+                           "(LO-RANSAC, pip install 'dcorr[poselib]')"})
+    threshold: float = field(default=1e-3, metadata={"flag": "pose-th", "min": 1e-12, "help":
+                             "inlier threshold in normalised units (CLNet / OANet 1e-3)"})
+    threshold_px: float | None = field(default=None, metadata={"flag": "pose-px", "min": 1e-9, "help":
+                                       "inlier threshold in pixels ÷ the pair's mean focal (SuperGlue 1, LoFTR "
+                                       "0.5); overrides --pose-th"})
+    prob: float = 0.99999  # OpenCV estimators (PoseLib runs with its own defaults, as glue-factory does)
+    distance: float = 50.0  # recoverPose's triangulation cut-off in baselines (OpenCV's default; see pose.py)
+    max_iters: int = 10000  # OpenCV USAC
+    focal_rule: str = "mean"  # px → normalised: "mean" of fx, fy of both images (PoseLib) | "fx0fy1" (SuperGlue)
+
+    def threshold_for(self, focals=None) -> float:
+        """The normalised threshold of a pair with focal lengths (fx0, fy0, fx1, fy1) in pixels."""
+        if self.threshold_px is None or focals is None:
+            return self.threshold
+        fx0, fy0, fx1, fy1 = (float(f) for f in focals)
+        focal = (fx0 + fy1) / 2 if self.focal_rule == "fx0fy1" else (fx0 + fy0 + fx1 + fy1) / 4
+        return self.threshold_px / focal
 
 
 @dataclass(frozen=True)
@@ -144,8 +190,9 @@ class EvalConf:
     strict: bool = field(default=False, metadata={"flag": "strict", "cmds": EV, "help": "a corrupt shard is fatal"})
     allow_overlap: bool = field(default=False, metadata={"flag": "allow-overlap", "cmds": EV, "help":
                                 "evaluate even on frames the checkpoint was trained on"})
+    pose: PoseConf = field(default_factory=PoseConf, metadata={"cmds": EV})
     subset: str | None = None
 
 
-__all__ = ["CorrMAEConf", "ENDPOINTS", "ESS_LOSSES", "EvalConf", "INTERACTIONS", "LoaderConf", "PRETRAIN_ON",
-           "PrunerConf", "TrainConf", "mix_ratio"]
+__all__ = ["CorrMAEConf", "DECODER_ATTN", "ENDPOINTS", "ESS_LOSSES", "ESTIMATORS", "EvalConf", "INTERACTIONS",
+           "LoaderConf", "PRETRAIN_ON", "PoseConf", "PrunerConf", "TrainConf", "mix_ratio"]

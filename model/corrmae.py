@@ -11,11 +11,39 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .blocks import FlowBlock, to_tokens
+from .blocks import FlowBlock, SoftmaxBlock, to_tokens
 from .conf import CorrMAEConf
 from .encoders import encoder_spec
 from .geometry import gather_points
 from .losses import corrmae_loss
+
+
+class LocalPrompt(nn.Module):
+    """`--decoder-knn K` (not the paper's): each mask token gathers the K visible tokens nearest it in
+    the image whose keypoint its prompt gives (branch A: image B), embeds each with their offset,
+    and adds an attention-weighted sum of them — the locality a linear-attention decoder cannot
+    express. It reads only the visible tokens the encoder produced and keypoint offsets in the known
+    image, never the visible correspondences' other keypoints, so the encoder still has to carry them.
+    tokens (B, Q, C), visible (B, V, C), known_q (B, Q, 2), known_v (B, V, 2) → (B, Q, C)."""
+
+    def __init__(self, c: int, k: int):
+        super().__init__()
+        self.k = k
+        self.pos = nn.Linear(2, c)
+        self.edge = nn.Sequential(nn.Linear(2 * c, c), nn.GELU(), nn.Linear(c, c))
+        self.score = nn.Linear(c, 1)
+        self.out = nn.Linear(c, c)
+
+    def forward(self, tokens, visible, known_q, known_v):
+        B, Q, C = tokens.shape
+        k = min(self.k, visible.shape[1])
+        idx = torch.cdist(known_q.detach(), known_v.detach()).topk(k, dim=-1, largest=False).indices  # (B, Q, k)
+        flat = idx.reshape(B, Q * k)
+        nb = gather_points(visible, flat).view(B, Q, k, C)
+        rel = known_q[:, :, None] - gather_points(known_v, flat).view(B, Q, k, 2)
+        e = self.edge(torch.cat([nb, self.pos(rel * 10.0)], -1))  # offsets ~0.05 in normalised units: × 10
+        w = torch.softmax(self.score(e), dim=2)
+        return tokens + self.out((w * e).sum(2))
 
 
 class CorrMAE(nn.Module):
@@ -30,7 +58,9 @@ class CorrMAE(nn.Module):
         self.proj = nn.Sequential(nn.Conv2d(4, c, 1), nn.BatchNorm2d(c), nn.ReLU())
         self.encoder = encoder_spec(conf.encoder).make(c, conf.knn, conf.interaction)
         self.prompt = nn.Sequential(nn.Linear(4, c), nn.GELU(), nn.Linear(c, c))
-        self.decoder = nn.ModuleList(FlowBlock(c) for _ in range(conf.decoder_depth))
+        block = SoftmaxBlock if conf.decoder_attention == "softmax" else FlowBlock
+        self.decoder = nn.ModuleList(block(c) for _ in range(conf.decoder_depth))
+        self.local = LocalPrompt(c, conf.decoder_knn) if conf.decoder_knn else None
         self.head = nn.Sequential(nn.LayerNorm(c), nn.Linear(c, c), nn.GELU(), nn.Linear(c, 4))
 
     def mask(self, corr: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -44,27 +74,34 @@ class CorrMAE(nn.Module):
             order = torch.rand(B, M, device=corr.device).argsort(-1)
         return order[:, :n_mask], order[:, n_mask:]
 
-    def _random_like(self, pts: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
+    def _random_like(self, pts: torch.Tensor, ref: torch.Tensor, u: torch.Tensor | None = None) -> torch.Tensor:
         """Uniform random keypoints inside each sample's bounding box of `ref` (B, M, 2); zeros when
-        prompt noise is off."""
+        prompt noise is off. u: given uniform [0, 1) draws of pts' shape (held-out scoring)."""
         if not self.conf.prompt_noise:
             return torch.zeros_like(pts)
         lo, hi = ref.amin(1, keepdim=True), ref.amax(1, keepdim=True)
-        return lo + (hi - lo) * torch.rand_like(pts)
+        return lo + (hi - lo) * (torch.rand_like(pts) if u is None else u)
 
-    def _decode(self, tokens: torch.Tensor, visible: torch.Tensor) -> torch.Tensor:
+    def _decode(self, tokens: torch.Tensor, visible: torch.Tensor, known_q: torch.Tensor,
+                known_v: torch.Tensor) -> torch.Tensor:
         n = tokens.shape[1]
+        if self.local is not None:
+            tokens = self.local(tokens, visible, known_q, known_v)
         t = torch.cat([tokens, visible], 1)
         for blk in self.decoder:
             t = blk(t)
         return self.head(t[:, :n])
 
-    def forward(self, corr: torch.Tensor) -> dict[str, torch.Tensor]:
-        """corr: (B, M, 4) normalised (near-)inlier correspondences.
+    def forward(self, corr: torch.Tensor, masks: tuple[torch.Tensor, torch.Tensor] | None = None,
+                noise: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        """corr: (B, M, 4) normalised (near-)inlier correspondences. masks: given (masked idx (B, rM),
+        visible idx (B, M − rM)) and noise: given uniform draws (B, rM, 4) for the prompts' random
+        keypoints (A slots, B slots), so held-out scoring is fixed; drawn from the torch RNG otherwise.
 
         Returns the loss terms (loss, rec_a, rec_b, dist) and pred_a / pred_b (B, rM, 2), gt (B, rM, 4).
         """
-        m_idx, v_idx = self.mask(corr)
+        m_idx, v_idx = masks if masks is not None else self.mask(corr)
+        ua, ub = (None, None) if noise is None else (noise[..., :2], noise[..., 2:])
         vis, gt = gather_points(corr, v_idx), gather_points(corr, m_idx)
         tok, _ = self.encoder(self.proj(vis.transpose(1, 2).unsqueeze(-1)))
         tok = to_tokens(tok)
@@ -74,8 +111,9 @@ class CorrMAE(nn.Module):
             xa_p, xb_p = gather_points(xa, perm), gather_points(xb, perm)
         else:
             xa_p, xb_p = xa, xb
-        pred_a = self._decode(self.prompt(torch.cat([self._random_like(xa, corr[..., :2]), xb_p], -1)), tok)[..., :2]
-        pred_b = self._decode(self.prompt(torch.cat([xa_p, self._random_like(xb, corr[..., 2:])], -1)), tok)[..., 2:]
+        ra, rb = self._random_like(xa, corr[..., :2], ua), self._random_like(xb, corr[..., 2:], ub)
+        pred_a = self._decode(self.prompt(torch.cat([ra, xb_p], -1)), tok, xb_p, vis[..., 2:])[..., :2]
+        pred_b = self._decode(self.prompt(torch.cat([xa_p, rb], -1)), tok, xa_p, vis[..., :2])[..., 2:]
         out = corrmae_loss(pred_a, pred_b, gt, self.conf.lam_dist, self.conf.use_dist)
         return {**out, "pred_a": pred_a, "pred_b": pred_b, "gt": gt}
 

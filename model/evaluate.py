@@ -11,7 +11,7 @@ the checkpoints): shared frames are refused (unless allow_overlap), shared scene
 from __future__ import annotations
 
 from collections import defaultdict
-from dataclasses import fields, replace
+from dataclasses import asdict, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -24,7 +24,9 @@ from dcorr.manifests.reader import is_dataset
 from .checkpoint import load_checkpoint, load_pruner
 from .conf import EvalConf, LoaderConf
 from .data import make_pipeline
-from .metrics import average_precision, pose_error, pose_from_essential, pose_ransac, precision_recall_f1, summarise
+from . import pose
+from .conf import PoseConf
+from .metrics import average_precision, pose_error, precision_recall_f1, summarise
 from .pruner import Pruner
 from .runtime import pick_device
 
@@ -54,8 +56,9 @@ def trained_n(checkpoint: str) -> int:
     return n
 
 
-def pair_record(out: dict, batch: dict, i: int, stages: int, th: float) -> dict:
-    """The per-pair metrics of pair i of a forward pass."""
+def pair_record(out: dict, batch: dict, i: int, stages: int, th: float, pconf: PoseConf | None = None) -> dict:
+    """The per-pair metrics of pair i of a forward pass: the DLT pose (Ê decomposed on the predicted
+    inliers) and the robust estimator's on them (OANet's test protocol), each with its failure."""
     E = out["e_hat"][i].double().cpu().numpy()
     pred = out["inlier"][i].cpu().numpy()
     score = out["score"][i].cpu().numpy()
@@ -64,15 +67,21 @@ def pair_record(out: dict, batch: dict, i: int, stages: int, th: float) -> dict:
     R, t = batch["R"][i].double().numpy(), batch["t"][i].double().numpy()
     p, r, f = precision_recall_f1(pred, label)
     f_logit = precision_recall_f1(score > stages - 0.5, label)[2]
+    pconf = pconf or PoseConf()
+    dlt = pose.from_essential(E, xn[pred, :2], xn[pred, 2:], pconf.distance)
+    rob = pose.estimate(xn[pred, :2], xn[pred, 2:], pconf, batch["focals"][i].tolist() if "focals" in batch else None)
+    err_R, err_t = pose.errors(R, t, rob)
     return {"key": batch["key"][i], "source": batch["source"][i], "ap": average_precision(score, label),
-            "err_dlt": pose_error(R, t, *pose_from_essential(E, xn[pred, :2], xn[pred, 2:])),
-            "err_ransac": pose_error(R, t, *pose_ransac(xn[pred, :2], xn[pred, 2:])), "p": p, "r": r, "f": f,
+            "err_dlt": pose_error(R, t, dlt), "fail_dlt": dlt.failure,
+            "err_ransac": max(err_R, err_t), "fail_ransac": rob.failure, "err_R": err_R, "err_t": err_t,
+            "n_pred": int(pred.sum()), "n_pose_inliers": rob.inliers, "p": p, "r": r, "f": f,
             "f_logit": f_logit, "n_gt_inliers": int(label.sum())}
 
 
 @torch.no_grad()
-def evaluate_model(model: Pruner, lconf: LoaderConf, device: torch.device) -> dict:
-    """Evaluate `model` on lconf's shards (mode eval, the N and seed lconf gives)."""
+def evaluate_model(model: Pruner, lconf: LoaderConf, device: torch.device, pconf: PoseConf | None = None) -> dict:
+    """Evaluate `model` on lconf's shards (mode eval, the N and seed lconf gives); poses by pconf."""
+    pconf = pconf or PoseConf()
     was_training = model.training
     model.eval()
     pipe = make_pipeline(replace(lconf, mode="eval", resampled=False, shuffle=0, workers=0,
@@ -80,7 +89,8 @@ def evaluate_model(model: Pruner, lconf: LoaderConf, device: torch.device) -> di
     pairs = []
     for batch in pipe:
         out = model(batch["corr"].to(device))
-        pairs += [pair_record(out, batch, i, len(model.stages), model.conf.verify_th) for i in range(len(batch["key"]))]
+        pairs += [pair_record(out, batch, i, len(model.stages), model.conf.verify_th, pconf)
+                  for i in range(len(batch["key"]))]
     model.train(was_training)
     by_source = defaultdict(list)
     for p in pairs:
@@ -88,6 +98,7 @@ def evaluate_model(model: Pruner, lconf: LoaderConf, device: torch.device) -> di
     reader = pipe.reader
     return {"per_source": {s: summarise(ps) for s, ps in sorted(by_source.items())}, "overall": summarise(pairs),
             "pairs": sorted(pairs, key=lambda p: p["key"]), "num_corr": lconf.num_corr, "seed": lconf.seed,
+            "pose": asdict(pconf),
             "skipped": dict(reader.transform.skips) if reader else {},
             "refused": dict(reader.refused) if reader else {},
             "unreadable": len(pipe.handler.skipped)}
@@ -102,7 +113,7 @@ def evaluate(conf: EvalConf) -> dict:
     model = load_pruner(conf.checkpoint, dev)
     lconf = LoaderConf(shards=tuple(conf.shards), mode="eval", strict=conf.strict, subset=conf.subset, num_corr=n,
                        seed=conf.seed)
-    rep = evaluate_model(model, lconf, dev)
+    rep = evaluate_model(model, lconf, dev, conf.pose)
     if not rep["pairs"]:
         raise DcorrError(f"no evaluation pairs in {list(conf.shards)} ({rep['skipped'] or rep['refused']})")
     rep["overlap"] = _overlap_note(ov)

@@ -46,6 +46,29 @@ def sym_epi_rows(x: np.ndarray, E: np.ndarray) -> np.ndarray:
     return sym_epipolar(x[:, :2].astype(np.float64), x[:, 2:].astype(np.float64), E)
 
 
+def focals(meta: dict) -> list[float]:
+    """(fx0, fy0, fx1, fy1) in pixels: what a pixel threshold is divided by (`PoseConf.threshold_for`)."""
+    return [float(f["K"][i][i]) for f in meta["frames"] for i in (0, 1)]
+
+
+AUG_SHIFT = 0.2  # --augment S: shift ±AUG_SHIFT·S (normalised units), rotation ±180·S°, scale 2^±S/2
+
+
+def augment(x: np.ndarray, rng: np.random.Generator, strength: float = 1.0) -> np.ndarray:
+    """A random similarity (rotation, scale, shift) of each image's coordinates, and the two images
+    swapped with p = 0.5: the set stays a set of true correspondences (of cameras turned about their
+    axis, zoomed, with another principal point), but no fixed map from one image to the other can be
+    memorised. x: (M, 4) → (M, 4) float32."""
+    out = np.empty_like(x)
+    for side in (0, 1):
+        th, s = rng.uniform(-np.pi, np.pi) * strength, 2.0 ** (rng.uniform(-0.5, 0.5) * strength)
+        R = s * np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+        out[:, 2 * side:2 * side + 2] = x[:, 2 * side:2 * side + 2] @ R.T + rng.uniform(-1, 1, 2) * AUG_SHIFT * strength
+    if rng.random() < 0.5:
+        out = out[:, [2, 3, 0, 1]]
+    return out.astype(np.float32)
+
+
 class Transform:
     """Per-sample transform; returns None to skip (counted by reason in self.skips)."""
 
@@ -116,7 +139,12 @@ class Transform:
         return self._sample(s, x, idx[self.rng.permutation(len(idx))[:m]])  # distinct correspondences only
 
     def _sample(self, s: dict, x: np.ndarray, take: np.ndarray) -> dict:
-        return {"corr": torch.from_numpy(x[take]), "index": torch.from_numpy(take.astype(np.int64)),
+        if self.conf.augment:
+            x = augment(x[take], self.rng, self.conf.augment)
+            take_x = np.arange(len(take))
+        else:
+            take_x = take
+        return {"corr": torch.from_numpy(x[take_x]), "index": torch.from_numpy(take.astype(np.int64)),
                 "key": s["__key__"], "source": s["meta"]["source"], "url": s.get("__url__") or ""}
 
     def _finetune(self, s: dict, x: np.ndarray):
@@ -143,4 +171,5 @@ class Transform:
                 "R": torch.from_numpy(R.astype(np.float32)), "t": torch.from_numpy(t.astype(np.float32)),
                 "E": torch.from_numpy(E.astype(np.float32)),
                 "virt": torch.from_numpy(virtual_correspondences(E, self.conf.virtual)),
+                "focals": torch.tensor(focals(meta), dtype=torch.float64),
                 "key": s["__key__"], "source": meta["source"], "url": s.get("__url__") or ""}

@@ -32,7 +32,7 @@ from pathlib import Path
 from dcorr.manifests.errors import DcorrError
 from dcorr.model.conf import mix_ratio
 
-from .conf import BASELINE, GT_REFERENCE, SETTING_FILTERS, AblateConf
+from .conf import BASELINE, COPY_INIT, GT_REFERENCE, POSITIVE_CONTROL, SETTING_FILTERS, AblateConf
 
 PRETRAIN_ON = {"none": "all", "ransac": "kept", "gt": "gt"}  # a setting's FILTER → what CorrMAE reads
 EVAL_KEYS = ("n_pairs", "n_ap", "num_corr", "ap", "f1", "f1_of_means", "f1_logit", "precision", "recall", "auc5",
@@ -100,20 +100,59 @@ def _check_disjoint(ev: Path, train_roots: list[Path]) -> None:
 
 
 class _Clock:
-    """'cell 2 of 5: sift-ratio (seed 0) — finetune', with an overall ETA from finished phases."""
+    """'cell 2 of 5: sift-ratio (seed 0) — finetune (0.4 min into the cell)'."""
 
     def __init__(self, n_cells: int, quiet: bool):
-        self.n, self.quiet, self.t0, self.done = n_cells, quiet, time.perf_counter(), 0
+        self.n, self.quiet, self.t0 = n_cells, quiet, time.perf_counter()
 
     def say(self, k: int, name: str, phase: str) -> None:
-        if self.quiet:
-            return
-        el = time.perf_counter() - self.t0
-        eta = f", ETA ~{(el / self.done) * (self.n - self.done) / 60:.1f} min" if self.done else ""
-        print(f"cell {k} of {self.n}: {name} — {phase} (elapsed {el / 60:.1f} min{eta})", flush=True)
+        if not self.quiet:
+            el = time.perf_counter() - self.t0
+            print(f"cell {k} of {self.n}: {name} — {phase} ({el / 60:.1f} min into the cell)", flush=True)
 
-    def cell_done(self) -> None:
-        self.done += 1
+
+def _untrained_init(out: Path, conf: AblateConf, seed: int) -> Path:
+    """The copy-init control's --init: the CorrMAE the pre-trained arms start from (same options, the
+    seed's init), saved before any step: fine-tuning maps its encoder into every stage as it does a
+    pre-trained one."""
+    import torch
+
+    from dcorr.model.checkpoint import save_checkpoint
+    from dcorr.model.corrmae import CorrMAE
+    from dcorr.model.train import _jsonable
+
+    from .presets import train_conf
+
+    path = out / "runs" / f"init-s{seed}" / "last.ckpt"
+    if path.exists():
+        return path
+    tconf = train_conf("pretrain", conf.preset, str(path.parent), (), {**conf.train.get("pretrain", {}), "seed": seed})
+    torch.manual_seed(seed)  # the trainer seeds rank 0 with the run's seed before it builds the model
+    model = CorrMAE(tconf.mae)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    save_checkpoint(path, model=model.state_dict(), step=0, config=_jsonable(tconf), kind="pretrain")
+    return path
+
+
+def _pretrain_cell(out: Path, setting: str, seed: int, conf: AblateConf, data: dict, say, quiet: bool
+                   ) -> tuple[dict, str | None]:
+    """(what the row records of pre-training, the --init of its fine-tuning)."""
+    from .ablate_report import data_outliers, pretrain_report, tail_loss
+
+    if setting == BASELINE:
+        return {}, None
+    if setting == COPY_INIT:
+        init = _untrained_init(out, conf, seed)
+        return pretrain_report(init, data["eval"], conf), str(init)
+    matcher, filt = parse_setting(setting)
+    pre_data = data["pre"][matcher]  # built by the parent (`_run_cells`): never two builds of one folder at once
+    row = {"matcher": matcher, "filter": filt, **data_outliers(pre_data, pretrain_on(filt), conf)}
+    pre = out / "runs" / f"pre-{_slug(setting)}-s{seed}"
+    say("pretrain")
+    init = str(_train("pretrain", pre, pre_data, conf, seed, quiet, pretrain_on=pretrain_on(filt),
+                      eval_shards=[str(data["eval"])]))
+    row.update(tail_loss(pre), **pretrain_report(pre / "last.ckpt", data["eval"], conf, pre / "pretrain_eval.json"))
+    return row, init
 
 
 def _cell(out: Path, setting: str, seed: int, conf: AblateConf, data: dict, clock: _Clock, k: int,
@@ -121,20 +160,12 @@ def _cell(out: Path, setting: str, seed: int, conf: AblateConf, data: dict, cloc
     from dcorr.model.conf import EvalConf
     from dcorr.model.evaluate import evaluate
 
-    from .ablate_report import data_outliers, eval_curve, tail_loss
+    from .ablate_report import eval_curve
 
     name = f"{setting} (seed {seed})"
     row: dict = {"setting": setting, "seed": seed}
-    init = None
-    if setting != BASELINE:
-        matcher, filt = parse_setting(setting)
-        clock.say(k, name, "build")
-        pre_data = pretrain_data(out, setting, conf, quiet)
-        row.update(matcher=matcher, filter=filt, **data_outliers(pre_data, pretrain_on(filt), conf))
-        pre = out / "runs" / f"pre-{_slug(setting)}-s{seed}"
-        clock.say(k, name, "pretrain")
-        init = str(_train("pretrain", pre, pre_data, conf, seed, quiet, pretrain_on=pretrain_on(filt)))
-        row.update(tail_loss(pre))
+    pre_row, init = _pretrain_cell(out, setting, seed, conf, data, lambda phase: clock.say(k, name, phase), quiet)
+    row.update(pre_row)
     clock.say(k, name, "finetune")
     extra = {"init": init}
     if conf.train.get("finetune", {}).get("eval_every"):
@@ -142,7 +173,8 @@ def _cell(out: Path, setting: str, seed: int, conf: AblateConf, data: dict, cloc
     ft = out / "runs" / f"ft-{_slug(setting)}-s{seed}"
     _train("finetune", ft, data["finetune"], conf, seed, quiet, **extra)
     clock.say(k, name, "eval")
-    rep = evaluate(EvalConf(checkpoint=str(ft / "last.ckpt"), shards=(str(data["eval"]),), device=conf.device))
+    rep = evaluate(EvalConf(checkpoint=str(ft / "last.ckpt"), shards=(str(data["eval"]),), device=conf.device,
+                            pose=conf.pose))
     row.update({k_: rep["overall"].get(k_) for k_ in EVAL_KEYS})
     row["pairs"] = [{k_: p[k_] for k_ in ("key", "ap", "f", "f_logit", "err_dlt", "err_ransac")} for p in rep["pairs"]]
     row["curve"] = eval_curve(ft)
@@ -150,10 +182,10 @@ def _cell(out: Path, setting: str, seed: int, conf: AblateConf, data: dict, cloc
 
 
 def _settings(conf: AblateConf, pre_has_gt: bool) -> list[str]:
-    out = [BASELINE, *conf.settings]
-    if conf.gt_reference and pre_has_gt and GT_REFERENCE not in out:
-        out.append(GT_REFERENCE)
-    return out
+    """none, the copy-init control, the given arms, the GT reference and the positive control."""
+    out = [BASELINE] + ([COPY_INIT] if conf.controls and conf.settings else []) + list(conf.settings)
+    extra = ([GT_REFERENCE] if conf.gt_reference else []) + ([POSITIVE_CONTROL] if conf.controls else [])
+    return out + [s for s in extra if pre_has_gt and s not in out]
 
 
 def _check_config(out: Path, conf: AblateConf) -> None:
@@ -161,7 +193,8 @@ def _check_config(out: Path, conf: AblateConf) -> None:
     cfg_file = out / "ablate.json"
     if cfg_file.exists():
         old = json.loads(cfg_file.read_text())
-        fixed = [k for k in cfg if k not in ("settings", "seeds", "device", "workers", "gt_reference", "endpoint")]
+        fixed = [k for k in cfg if k not in ("settings", "seeds", "device", "workers", "jobs", "gt_reference",
+                                             "controls", "endpoint")]
         if any(old.get(k) != cfg.get(k) for k in fixed):
             raise DcorrError(f"{out} holds an ablation with another config (only --matchers, --seeds and --endpoint "
                              "may change); use a new --out")
@@ -189,24 +222,40 @@ def _prepare(conf: AblateConf, out: Path, quiet: bool) -> dict:
     return data
 
 
+def _cell_file(out: Path, setting: str, seed: int) -> Path:
+    return out / "cells" / f"{_slug(setting)}-s{seed}.json"
+
+
+def _cell_job(out: Path, setting: str, seed: int, conf: AblateConf, data: dict, k: int, n: int, quiet: bool) -> None:
+    """One cell, written atomically (a cell exists only once complete): in this process or a pool's."""
+    import torch
+
+    if conf.jobs > 1:
+        torch.set_num_threads(1)
+    clock = _Clock(n, quiet)
+    row = _cell(out, setting, seed, conf, data, clock, k, quiet)
+    cell = _cell_file(out, setting, seed)
+    tmp = cell.with_suffix(".tmp")
+    tmp.write_text(json.dumps(row, indent=1))
+    os.replace(tmp, cell)
+
+
 def _run_cells(conf: AblateConf, out: Path, settings: list[str], seeds: list[int], data: dict,
                quiet: bool) -> list[dict]:
-    clock = _Clock(len(settings) * len(seeds), quiet)
-    rows, k = [], 0
-    for setting in settings:
-        for seed in seeds:
-            k += 1
-            cell = out / "cells" / f"{_slug(setting)}-s{seed}.json"
-            if not cell.exists():
-                if setting != BASELINE:
-                    _check_disjoint(data["eval"], [pretrain_data(out, setting, conf, quiet)])
-                row = _cell(out, setting, seed, conf, data, clock, k, quiet)
-                tmp = cell.with_suffix(".tmp")
-                tmp.write_text(json.dumps(row, indent=1))
-                os.replace(tmp, cell)  # a cell exists only once complete
-            rows.append(json.loads(cell.read_text()))
-            clock.cell_done()
-    return rows
+    """Every (setting, seed) cell, reusing finished ones; --jobs J runs J cells at once (one thread
+    each: small models use a core better one per process than two per model)."""
+    from .distribute import pool_map
+
+    cells = [(s, seed) for s in settings for seed in seeds]
+    todo = [(s, seed) for s, seed in cells if not _cell_file(out, s, seed).exists()]
+    data = {**data, "pre": dict(data.get("pre", {}))}
+    for s in sorted({s for s, _ in todo} - {BASELINE, COPY_INIT}):  # builds and held-out checks before the pool
+        root = pretrain_data(out, s, conf, quiet)
+        _check_disjoint(data["eval"], [root])
+        data["pre"][parse_setting(s)[0]] = root
+    n = len(todo)
+    pool_map(_cell_job, [(out, s, seed, conf, data, k + 1, n, quiet) for k, (s, seed) in enumerate(todo)], conf.jobs)
+    return [json.loads(_cell_file(out, s, seed).read_text()) for s, seed in cells]
 
 
 def main(conf: AblateConf, out: Path, quiet: bool = False) -> Path:
@@ -220,30 +269,57 @@ def main(conf: AblateConf, out: Path, quiet: bool = False) -> Path:
     return write_outputs(out, rows, conf.endpoint)
 
 
-def seeds_needed(sigma: float, delta: float, z_sum: float = 2.8) -> int:
-    """Seeds per arm for an 80 % power, two-sided 5 % test of a difference `delta` between two arms
-    whose per-seed endpoint has SD `sigma`: S ≈ 2 (2.8 σ / Δ)² (z₀.₉₇₅ + z₀.₈ = 1.96 + 0.84)."""
-    return max(2, math.ceil(2 * (z_sum * sigma / delta) ** 2)) if sigma > 0 else 2
+PILOT_SEEDS = 4  # σ from 2 seeds is too rough to plan with
+
+
+def seeds_needed(sd_diff: float, delta: float, power: float = 0.8, alpha: float = 0.05, cap: int = 10_000) -> int:
+    """Seeds for a paired two-sided t-test of a difference `delta` at `power`, when the per-seed paired
+    difference has SD `sd_diff`: the smallest S with (t₁₋α/₂,S−1 + t_power,S−1) · sd / √S ≤ Δ."""
+    from scipy import stats
+
+    if not sd_diff > 0:
+        return 2
+    for S in range(2, cap):
+        if (stats.t.ppf(1 - alpha / 2, S - 1) + stats.t.ppf(power, S - 1)) * sd_diff / math.sqrt(S) <= delta:
+            return S
+    return cap
+
+
+def _pilot_arms(data: dict) -> tuple[list[str], str]:
+    if data["pre_has_gt"]:
+        return [GT_REFERENCE, POSITIVE_CONTROL], "the positive control (100 % outliers − GT inliers)"
+    return [BASELINE], "one arm's seed-to-seed spread (√2 σ; no GT for a paired contrast)"
 
 
 def pilot(conf: AblateConf, out: Path, delta: float, quiet: bool = False) -> str:
-    """Train 2 seeds of the no-pre-training arm, estimate the seed SD of the endpoint, and say how
-    many seeds resolve `delta` (endpoint points). Its cells are the main run's first two."""
+    """Train ≥ 4 seeds of the arms of the main contrast (GT inliers and the positive control when the
+    pre-training data has GT), estimate the SD of their per-seed paired difference — what the main
+    contrasts' intervals are made of — and say how many seeds resolve `delta` (endpoint points). The
+    pilot's cells are the main run's first ones."""
+    import numpy as np
+
     from .ablate_report import endpoint_value
 
     out = Path(out)
     data = _prepare(conf, out, quiet)
-    rows = _run_cells(conf, out, [BASELINE], [conf.seed, conf.seed + 1], data, quiet)
-    v = [endpoint_value(r, conf.endpoint) for r in rows]
-    sigma = abs(v[0] - v[1]) / math.sqrt(2)
+    arms, what = _pilot_arms(data)
+    seeds = [conf.seed + k for k in range(max(PILOT_SEEDS, conf.seeds))]
+    rows = _run_cells(conf, out, arms, seeds, data, quiet)
+    v = {a: [endpoint_value(r, conf.endpoint) for r in rows if r["setting"] == a] for a in arms}
+    diff = np.subtract(v[arms[1]], v[arms[0]]) if len(arms) == 2 else np.sqrt(2) * (np.asarray(v[arms[0]]) -
+                                                                                    np.mean(v[arms[0]]))
+    sd = float(np.std(diff, ddof=1))
     scale = 100.0  # endpoints are fractions, shown in points
-    d = delta / scale
-    lines = [f"pilot: {conf.endpoint} of the no-pre-training arm, seeds {conf.seed} and {conf.seed + 1}: "
-             f"{v[0] * scale:.2f}, {v[1] * scale:.2f} (n = {rows[0]['n_pairs']} evaluation pairs)",
-             f"σ_seed ≈ |a − b| / √2 = {sigma * scale:.2f} points (one pair of seeds: a rough estimate)"]
-    for dd in sorted({d, d / 2, 2 * d}):
-        lines.append(f"  Δ = {dd * scale:.2f} points at 80 % power: ≈ {seeds_needed(sigma, dd)} seeds per arm")
+    lines = [f"pilot: {conf.endpoint} over seeds {seeds[0]}..{seeds[-1]} (n = {rows[0]['n_pairs']} evaluation pairs)"]
+    lines += [f"  {a}: " + ", ".join(f"{x * scale:.2f}" for x in v[a]) + f"  (SD {np.std(v[a], ddof=1) * scale:.2f})"
+              for a in arms]
+    if len(arms) == 2:
+        lines.append(f"paired difference ({arms[1]} − {arms[0]}): mean {np.mean(diff) * scale:+.2f}, "
+                     f"SD {sd * scale:.2f} points")
+    lines.append(f"SD of the contrast, from {what}: {sd * scale:.2f} points ({len(seeds)} seeds)")
+    for dd in sorted({delta, delta / 2, 2 * delta}):
+        lines.append(f"  Δ = {dd:.2f} points at 80 % power: ≈ {seeds_needed(sd, dd / scale)} seeds per arm")
     return "\n".join(lines)
 
 
-__all__ = ["AblateConf", "main", "parse_setting", "pilot", "seeds_needed"]
+__all__ = ["AblateConf", "PILOT_SEEDS", "main", "parse_setting", "pilot", "seeds_needed"]

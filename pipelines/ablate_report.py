@@ -13,12 +13,13 @@ import numpy as np
 
 from dcorr.model.metrics import oanet_map, pose_auc
 
-from .conf import BASELINE, GT_REFERENCE
+from .conf import BASELINE, COPY_INIT, GT_REFERENCE, POSITIVE_CONTROL
 from .intervals import paired_interval, spearman_interval, t_interval
 
 PER_PAIR = {"ap": "ap", "f1": "f", "f1_logit": "f_logit"}  # endpoint → the per-pair record it averages
 THRESH = {"5": 0, "10": 1, "20": 2}
-NAMES = {BASELINE: "no pre-training", GT_REFERENCE: "GT inliers (sift-nn putatives)"}
+NAMES = {BASELINE: "no pre-training", COPY_INIT: "no pre-training, copy-init", GT_REFERENCE: "GT inliers "
+         "(sift-nn putatives)", POSITIVE_CONTROL: "100 % outliers (sift-nn putatives; positive control)"}
 
 
 def _mean(vals):
@@ -26,8 +27,10 @@ def _mean(vals):
     return float(np.mean(vals)) if vals else None
 
 
-def endpoint_value(row: dict, endpoint: str) -> float:
-    """One seed's value of `endpoint` over its evaluation pairs."""
+LAST_K = 3  # the endpoint: the mean of the last K evaluation points of a fine-tuning run (--eval-every)
+
+
+def _final_value(row: dict, endpoint: str) -> float:
     pairs = row["pairs"]
     if endpoint in PER_PAIR:
         return _mean(p[PER_PAIR[endpoint]] for p in pairs) or 0.0
@@ -35,6 +38,46 @@ def endpoint_value(row: dict, endpoint: str) -> float:
     errs = [p["err_ransac" if ransac else "err_dlt"] for p in pairs]
     t = THRESH["".join(ch for ch in kind if ch.isdigit())]
     return (pose_auc(errs) if kind.startswith("auc") else oanet_map(errs))[t]
+
+
+def endpoint_steps(row: dict, endpoint: str) -> list[int]:
+    """The fine-tuning steps the endpoint averages: the last LAST_K evaluation points that carry it
+    ([] without --eval-every: then the final checkpoint's evaluation decides)."""
+    pts = [p for p in row.get("curve") or [] if p.get(endpoint) is not None]
+    return [p["step"] for p in pts[-LAST_K:]] if len(pts) >= LAST_K else []
+
+
+def endpoint_value(row: dict, endpoint: str) -> float:
+    """One seed's value of `endpoint`: the mean over its last LAST_K evaluation points (same pairs, same
+    N), so one noisy step does not decide; the final evaluation when the run has fewer points."""
+    steps = endpoint_steps(row, endpoint)
+    if not steps:
+        return _final_value(row, endpoint)
+    return float(np.mean([p[endpoint] for p in row["curve"] if p["step"] in steps and p.get(endpoint) is not None]))
+
+
+def pretrain_report(ckpt: Path, eval_root: Path, conf, saved: Path | None = None) -> dict:
+    """The arm's held-out reconstruction beside the trivial predictors (pretrain_eval.json, or scored
+    here for the untrained copy-init model): model, copy_nearest, local_affine and the ratio."""
+    if saved is not None and saved.exists():
+        rep = json.loads(saved.read_text())
+    else:
+        from dcorr.model.checkpoint import load_checkpoint
+        from dcorr.model.conf import CorrMAEConf, LoaderConf
+        from dcorr.model.corrmae import CorrMAE
+        from dcorr.model.pretrain_eval import HeldOut
+
+        from .presets import values
+
+        ck = load_checkpoint(ckpt)
+        mae = CorrMAEConf(**{k: v for k, v in ck["config"]["mae"].items() if k in CorrMAEConf.__dataclass_fields__})
+        model = CorrMAE(mae)
+        model.load_state_dict(ck["model"])
+        v = values("pretrain", conf.preset, conf.train.get("pretrain", {}))
+        rep = HeldOut([str(eval_root)], LoaderConf(num_kept=v["num_kept"], min_kept=v["min_kept"]), mae).report(
+            model, "cpu")
+    return {"rec": rep["model"], "rec_copy_nearest": rep["copy_nearest"], "rec_local_affine": rep["local_affine"],
+            "rec_over_copy": rep.get("model_over_copy_nearest")}
 
 
 def data_outliers(root: Path, pretrain_on: str, conf) -> dict:
@@ -91,6 +134,9 @@ def eval_curve(run: Path) -> list[dict]:
     return [{"step": r["step"], **r["eval"]} for r in map(json.loads, p.read_text().splitlines()) if "eval" in r]
 
 
+CONTRASTS = (("vs_gt", GT_REFERENCE), ("vs_none", BASELINE), ("vs_copy", COPY_INIT))
+
+
 def _arm(cells: list[dict], endpoint: str) -> dict:
     cells = sorted(cells, key=lambda c: c["seed"])
     vals = [endpoint_value(c, endpoint) for c in cells]
@@ -99,36 +145,55 @@ def _arm(cells: list[dict], endpoint: str) -> dict:
     for k in ("input_outlier_gt", "input_outlier_epi", "putative_outlier_gt", "putative_outlier_epi",
               "mean_input_matches"):
         row[k] = cells[0].get(k)
-    for k in ("ap", "f1", "f1_logit", "auc5", "auc20", "auc5_ransac", "auc20_ransac", "map5", "pretrain_loss"):
+    for k in ("ap", "f1", "f1_logit", "auc5", "auc20", "auc5_ransac", "auc20_ransac", "map5", "pretrain_loss", "rec",
+              "rec_copy_nearest", "rec_local_affine", "rec_over_copy"):
         row[k] = _mean(c.get(k) for c in cells)
     row.update(seeds=len(cells), eval_pairs=len(cells[0]["pairs"]), endpoint=endpoint, value=m, value_lo=lo,
-               value_hi=hi, per_seed=vals, seed_list=[c["seed"] for c in cells])
+               value_hi=hi, per_seed=vals, seed_list=[c["seed"] for c in cells],
+               endpoint_steps=endpoint_steps(cells[0], endpoint))
     return row
 
 
+def _contrast(r: dict, ref: dict, name: str) -> None:
+    """Δ of arm r against arm ref over the seeds both have (paired: same data order and pairs)."""
+    a = dict(zip(r["seed_list"], r["per_seed"], strict=True))
+    b = dict(zip(ref["seed_list"], ref["per_seed"], strict=True))
+    common = sorted(set(a) & set(b))
+    d, lo, hi = paired_interval([a[k] for k in common], [b[k] for k in common])
+    r.update({name: d, f"{name}_lo": lo, f"{name}_hi": hi, f"{name}_half": (hi - lo) / 2, f"{name}_seeds": len(common),
+              f"{name}_sd": float(np.std([a[k] - b[k] for k in common], ddof=1)) if len(common) > 1 else None})
+
+
 def summarise_rows(cells: list[dict], endpoint: str) -> tuple[list[dict], dict]:
-    """One row per setting (endpoint mean and interval, Δ vs none / vs GT with paired intervals), and
-    Spearman's ρ over the pre-trained rows."""
+    """One row per setting (endpoint mean and interval; Δ vs the GT-inlier arm, the primary contrast
+    between pre-trained arms, and vs both no-pre-training rows, each paired by seed), and Spearman's ρ
+    over the pre-trained rows."""
     by = defaultdict(list)
     for c in cells:
         by[c["setting"]].append(c)
     rows = {s: _arm(cs, endpoint) for s, cs in by.items()}
     for s, r in rows.items():
-        for ref, name in ((BASELINE, "vs_none"), (GT_REFERENCE, "vs_gt")):
+        for name, ref in CONTRASTS:
             if ref in rows and ref != s:
-                a, b = dict(zip(r["seed_list"], r["per_seed"], strict=True)), \
-                    dict(zip(rows[ref]["seed_list"], rows[ref]["per_seed"], strict=True))
-                common = sorted(set(a) & set(b))
-                d, lo, hi = paired_interval([a[k] for k in common], [b[k] for k in common])
-                r.update({f"{name}": d, f"{name}_lo": lo, f"{name}_hi": hi, f"{name}_half": (hi - lo) / 2,
-                          f"{name}_seeds": len(common)})
-    pre = [r for s, r in rows.items() if s != BASELINE and r.get("input_outlier_gt") is not None]
+                _contrast(r, rows[ref], name)
+    pre = [r for s, r in rows.items() if s not in (BASELINE, COPY_INIT) and r.get("input_outlier_gt") is not None]
     rho = {"rho": None, "lo": None, "hi": None, "arms": len(pre)}
     if len(pre) >= 3:
         S = min(r["seeds"] for r in pre)
         rho_v, lo, hi = spearman_interval([r["input_outlier_gt"] for r in pre], [r["per_seed"][:S] for r in pre])
         rho = {"rho": rho_v, "lo": lo, "hi": hi, "arms": len(pre)}
     return list(rows.values()), rho
+
+
+def positive_control(rows: list[dict]) -> dict | None:
+    """The positive control: Δ (100 % outliers − GT inliers) with its interval, and whether it separates."""
+    pc = next((r for r in rows if r["setting"] == POSITIVE_CONTROL and r.get("vs_gt") is not None), None)
+    if pc is None:
+        return None
+    lo, hi = pc["vs_gt_lo"], pc["vs_gt_hi"]
+    separates = bool(np.isfinite(lo) and (lo > 0 or hi < 0))
+    return {"delta": pc["vs_gt"], "lo": lo, "hi": hi, "seeds": pc["vs_gt_seeds"], "sd": pc.get("vs_gt_sd"),
+            "separates": separates}
 
 
 def _pts(v, lo=None, hi=None) -> str:
@@ -145,27 +210,51 @@ def _delta(r: dict, name: str) -> str:
     v, lo, hi = r[name], r[f"{name}_lo"], r[f"{name}_hi"]
     if not np.isfinite(lo):
         return f"{100 * v:+.2f} [–]"
-    return f"{100 * v:+.2f} [{100 * lo:+.2f}, {100 * hi:+.2f}] ±{100 * r[f'{name}_half']:.2f}"
+    return f"{100 * v:+.2f} [{100 * lo:+.2f}, {100 * hi:+.2f}]"
+
+
+def _ratio(v) -> str:
+    return "–" if v is None or not np.isfinite(v) else f"{v:.2f}"
+
+
+def control_line(pc: dict | None, endpoint: str) -> str:
+    if pc is None:
+        return "Positive control: not run (it needs GT on the pre-training data and --controls)."
+    head = (f"Positive control (100 % outliers − GT inliers, same putatives, {pc['seeds']} seeds): Δ {endpoint} "
+            f"{100 * pc['delta']:+.2f} [{100 * pc['lo']:+.2f}, {100 * pc['hi']:+.2f}] points")
+    if pc["separates"]:
+        return head + " — its interval excludes 0: the instrument detects the planted effect."
+    return head + (" — its interval contains 0: this run cannot tell GT inliers from pure outliers, so it "
+                   "cannot rank the other arms; the table below is not a ranking.")
 
 
 def markdown(rows: list[dict], rho: dict, endpoint: str) -> str:
     e = endpoint
-    head = (f"| pre-training input | input outlier % (GT / epipolar) | seeds | eval pairs | {e} [95 %] | AP | F1 "
-            f"| AUC@5° | AUC@20° | AUC@5° (RANSAC) | Δ {e} vs none [95 %] ± half-width "
-            f"| Δ {e} vs GT inliers [95 %] ± half-width |")
-    lines = [head, "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    lines = [control_line(positive_control(rows), e), ""]
+    head = (f"| pre-training input | input outlier % (GT / epipolar) | held-out rec ÷ copy-nearest | seeds "
+            f"| eval pairs | {e} [95 %] | AP | F1 | AUC@5° | AUC@20° | AUC@5° (robust) "
+            f"| Δ {e} vs GT inliers [95 %] | Δ {e} vs none [95 %] | Δ {e} vs none, copy-init [95 %] |")
+    lines += [head, "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
         name = NAMES.get(r["setting"], r["setting"])
         lines.append(f"| {name} | {_pts(r.get('input_outlier_gt'))} / {_pts(r.get('input_outlier_epi'))} "
-                     f"| {r['seeds']} | {r['eval_pairs']} | {_pts(r['value'], r['value_lo'], r['value_hi'])} "
+                     f"| {_ratio(r.get('rec_over_copy'))} | {r['seeds']} | {r['eval_pairs']} "
+                     f"| {_pts(r['value'], r['value_lo'], r['value_hi'])} "
                      f"| {_pts(r['ap'])} | {_pts(r['f1'])} | {_pts(r['auc5'])} | {_pts(r['auc20'])} "
-                     f"| {_pts(r['auc5_ransac'])} | {_delta(r, 'vs_none')} | {_delta(r, 'vs_gt')} |")
+                     f"| {_pts(r['auc5_ransac'])} | {_delta(r, 'vs_gt')} | {_delta(r, 'vs_none')} "
+                     f"| {_delta(r, 'vs_copy')} |")
     if rho["rho"] is not None:
         lines.append(f"\nSpearman's ρ (input outlier ratio vs {e}, {rho['arms']} pre-trained arms): {rho['rho']:+.2f} "
                      f"[{rho['lo']:+.2f}, {rho['hi']:+.2f}] (negative: {e} rises as outliers fall; interval: seeds "
                      "resampled)")
-    lines.append(f"\nIntervals: 95 % t-intervals over seeds; Δ over per-seed paired differences ({e} of each seed over "
-                 "the same evaluation pairs, at the training N).")
+    steps = next((r["endpoint_steps"] for r in rows if r.get("endpoint_steps")), [])
+    when = (f"the mean of the evaluations at fine-tuning steps {', '.join(map(str, steps))}" if steps else
+            "the final checkpoint's evaluation (no --eval-every)")
+    lines.append(f"\nEndpoint: {e}, {when}, at the training N on the same evaluation pairs. Primary contrasts: "
+                 "pre-trained arms vs the GT-inlier arm; intervals: 95 % t-intervals over seeds, Δ over per-seed "
+                 "paired differences. Held-out rec ÷ copy-nearest: the arm's CorrMAE reconstruction loss on the "
+                 "evaluation split over that of copying the nearest visible correspondence (< 1: better than "
+                 "the trivial predictor).")
     return "\n".join(lines) + "\n"
 
 
@@ -176,7 +265,8 @@ def write_outputs(out: Path, cells: list[dict], endpoint: str) -> Path:
     rows, rho = summarise_rows(cells, endpoint)
     flat = [{k: v for k, v in r.items() if not isinstance(v, list)} for r in rows]
     pq.write_table(pa.Table.from_pylist(flat), out / "ablation.parquet")
-    (out / "ablation.json").write_text(json.dumps({"endpoint": endpoint, "rows": rows, "spearman": rho}, indent=2))
+    (out / "ablation.json").write_text(json.dumps({"endpoint": endpoint, "rows": rows, "spearman": rho,
+                                                   "positive_control": positive_control(rows)}, indent=2))
     md = out / "ablation.md"
     md.write_text(markdown(rows, rho, endpoint))
     plot(out / f"ablation_{endpoint}.png", rows, endpoint)

@@ -266,7 +266,7 @@ def select_cmd(
                            "first_keys": t["pair_key"].to_pylist()[:show_keys] if len(t) else []}))
 
 
-from . import cli_import, cli_train  # noqa: E402, F401 - register their commands on `app`, after build's
+from . import cli_bench, cli_import, cli_train  # noqa: E402, F401 - register their commands on `app`, after build's
 
 
 def option_tables() -> dict[str, str]:

@@ -137,6 +137,40 @@ def import_megadepth(root: Annotated[Path, typer.Argument(help="MegaDepth root (
     _done(megadepth_to_posed, out, root, scene, out, rng, min_covisible)
 
 
+@import_app.command("pairs")
+def import_pairs(pairs: Annotated[Path, typer.Argument(help="pair list: img0 img1 rot0 rot1 K0(9) K1(9) T_0to1(16) "
+                                                       "per line (SuperGlue / LoFTR: ScanNet-1500, YFCC)")],
+                 images: Annotated[Path, typer.Option(help="the folder the list's image names are relative to")],
+                 out: Annotated[Path, typer.Option(help="posed JSON to write")],
+                 resize: Annotated[Optional[tuple[int, int]], typer.Option(help="W H: resize every image (K "
+                                                                           "scaled), e.g. 640 480 for ScanNet")] = None,
+                 resize_max: Annotated[Optional[int], typer.Option(min=16, help="or: resize to this long side (YFCC: "
+                                                                   "1600)")] = None):
+    """A SuperGlue / LoFTR pair list with GT → posed JSON with explicit pairs (K scaled with a resize,
+    EXIF rotations applied as SuperGlue does)."""
+    from dcorr.datagen.importers import pairs_to_posed
+
+    if resize and resize_max:
+        fail("give --resize W H or --resize-max L, not both")
+    if resize and min(resize) < 16:
+        fail(f"--resize {resize[0]} {resize[1]}: both sides ≥ 16 px")
+    _exists(pairs)
+    _done(pairs_to_posed, out, pairs, images, out, list(resize) if resize else [resize_max] if resize_max else None)
+
+
+@import_app.command("megadepth-npz")
+def import_megadepth_npz(npz: Annotated[Path, typer.Argument(help="LoFTR scene info, e.g. "
+                                                             "megadepth_test_1500_scene_info/0015_0.1_0.3.npz")],
+                         root: Annotated[Path, typer.Option(help="the folder image_paths are relative to (LoFTR's "
+                                                            "data/megadepth/test)")],
+                         out: Annotated[Path, typer.Option(help="posed JSON to write")]):
+    """LoFTR's MegaDepth-1500 scene-info .npz → posed JSON with its pairs (read without unpickling)."""
+    from dcorr.datagen.importers import megadepth_npz_to_posed
+
+    _exists(npz, root)
+    _done(megadepth_npz_to_posed, out, npz, root, out)
+
+
 @import_app.command("hdf5")
 def import_hdf5(path: Annotated[Path, typer.Argument(help="OANet/CLNet dump, e.g. yfcc-sift-2000-test.hdf5")],
                 out: Annotated[Path, typer.Option(help="dataset folder")]):

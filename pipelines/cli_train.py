@@ -13,7 +13,7 @@ import typer
 
 from .app import app, fail
 from .conf import SPLITS, AblateConf, BuildConf
-from .options import collect, shown_default, typer_parameter
+from .options import collect, make, shown_default, typer_parameter
 from .presets import options
 
 P = inspect.Parameter
@@ -89,7 +89,11 @@ def _train(cmd: str, kw: dict) -> None:
     if not quiet:
         typer.echo(f"preset {conf.preset}: " + json.dumps(_summary(conf)))
     last = train(conf, quiet=quiet)
-    if conf.eval_every and conf.eval_shards:
+    if conf.kind == "pretrain" and (out / "pretrain_eval.json").is_file():
+        from dcorr.model.pretrain_eval import one_line
+
+        typer.echo(one_line(json.loads((out / "pretrain_eval.json").read_text())))
+    if conf.kind == "finetune" and conf.eval_every and conf.eval_shards:
         from .render import eval_curve_plot
 
         typer.echo(f"evaluation curve: {eval_curve_plot(out)}")
@@ -115,8 +119,14 @@ def eval_cmd(**kw):
     from .render import eval_table
 
     shards, checkpoint = kw.pop("shard_args"), kw.pop("checkpoint")
-    as_json, subset = kw.pop("as_json"), kw.pop("subset")
-    rep = evaluate(eval_conf(str(checkpoint), shards, kw, str(subset) if subset else None))
+    as_json, subset, proto = kw.pop("as_json"), kw.pop("subset"), kw.pop("protocol")
+    conf = eval_conf(str(checkpoint), shards, kw, str(subset) if subset else None)
+    if proto:
+        from .benchmarks import protocol
+        from .cli_bench import pose_given
+
+        conf = replace(conf, pose=protocol(proto).pose_with(pose_given(kw)))
+    rep = evaluate(conf)
     if as_json:
         typer.echo(json.dumps(rep, indent=2, sort_keys=True))
         return
@@ -142,10 +152,10 @@ def ablate(**kw):
     from .ablate import main as run, pilot
 
     own = {o.key: kw.pop(o.key) for o in collect(AblateConf)}
-    conf = AblateConf(tuple(kw.pop("source")), tuple(s.strip() for s in kw.pop("matchers").split(",") if s.strip()),
-                      tuple(kw.pop("finetune_source")), tuple(kw.pop("eval_source")), preset=kw.pop("preset"),
-                      train=_stage_values(kw), build=_split_values(kw),
-                      **{k: v for k, v in own.items() if v is not None})
+    conf = make(AblateConf, {k: v for k, v in own.items() if v is not None}, sources=tuple(kw.pop("source")),
+                settings=tuple(s.strip() for s in kw.pop("matchers").split(",") if s.strip()),
+                finetune_sources=tuple(kw.pop("finetune_source")), eval_sources=tuple(kw.pop("eval_source")),
+                preset=kw.pop("preset"), train=_stage_values(kw), build=_split_values(kw))
     out, quiet, do_pilot, delta = kw.pop("out"), kw.pop("quiet"), kw.pop("pilot"), kw.pop("delta")
     if do_pilot:
         typer.echo(pilot(conf, out, delta, quiet=quiet))
@@ -224,7 +234,10 @@ def _eval_signature() -> inspect.Signature:
     head = [SHARDS, P("checkpoint", P.KEYWORD_ONLY, annotation=Annotated[Path, typer.Option(
         help="fine-tuned pruner checkpoint")]),
             P("as_json", P.KEYWORD_ONLY, default=False, annotation=Annotated[bool, typer.Option(
-                "--json", help="print JSON (with per-pair errors)")])]
+                "--json", help="print JSON (with per-pair errors)")]),
+            P("protocol", P.KEYWORD_ONLY, default=None, annotation=Annotated[Optional[str], typer.Option(
+                help="superglue | loftr | oanet | gluefactory: the robust estimator and threshold rule of a "
+                "paper's code (--estimator / --pose-th / --pose-px override it)")])]
     return inspect.Signature(head + _generated(options("eval")) + [SUBSET])
 
 

@@ -10,7 +10,7 @@ from dataclasses import asdict, dataclass, field
 
 from dcorr.datagen.conf import PairConf, Runtime, UnitConf
 from dcorr.manifests.errors import DcorrError
-from dcorr.model.conf import ENDPOINTS
+from dcorr.model.conf import ENDPOINTS, PoseConf
 
 EXECUTORS = ("local", "ray")  # pipelines/distribute.py EXECUTORS holds the functions
 
@@ -77,8 +77,11 @@ class Mixture:
         return {"mixture": [p.to_json() for p in self.parts]}
 
 
-BASELINE = "none"  # the no-pre-training row
+BASELINE = "none"  # the no-pre-training row (each pruner stage initialised independently)
+COPY_INIT = "none+copy"  # no pre-training, every stage initialised as a copy of an untrained CorrMAE's encoder:
+#   the pre-trained arms' init path without the pre-training, so "vs none" is not confounded by it
 GT_REFERENCE = "sift-nn+gt"  # pre-training on GT inliers of the SIFT-NN putatives
+POSITIVE_CONTROL = "sift-nn+gt@1.0"  # the same putatives at 100 % outliers: must differ from GT_REFERENCE
 SETTING_FILTERS = ("none", "ransac", "gt")  # MATCHER[+FILTER]; +gt@R: the controlled mix at outlier ratio R
 SPLITS = ("pretrain", "finetune", "eval")
 
@@ -98,11 +101,17 @@ class AblateConf:
     eval_seed: int = field(default=1, metadata={"flag": "eval-seed", "min": 0, "help": "seed of the evaluation build"})
     gt_reference: bool = field(default=True, metadata={"flag": "gt-reference",
                                                        "help": "add the GT-inlier row when pre-training data has GT"})
+    controls: bool = field(default=True, metadata={"flag": "controls", "help": "add the positive control (GT inliers "
+                           "vs 100 % outliers) and the copy-init no-pre-training row"})
     endpoint: str = field(default="ap", metadata={"flag": "endpoint", "choices": ENDPOINTS, "help":
                           "the metric the intervals are computed on (ap: per-pair average precision)"})
     device: str = field(default="auto", metadata={"flag": "device", "help": "auto | cpu | cuda[:N]"})
     workers: int | None = field(default=None, metadata={"flag": "workers", "min": 1, "help": "build processes"})
+    jobs: int = field(default=1, metadata={"flag": "jobs", "min": 1, "help": "cells trained at once, one thread each "
+                                           "(CPU: the number of cores)"})
+    pose: PoseConf = field(default_factory=PoseConf)  # the evaluation's robust estimator (--estimator, --pose-th)
 
 
 __all__ = ["AblateConf", "BASELINE", "BuildConf", "BuildError", "EXECUTORS", "ExecConf", "GT_REFERENCE", "Mixture",
+           "COPY_INIT", "POSITIVE_CONTROL",
            "SETTING_FILTERS", "SPLITS"]

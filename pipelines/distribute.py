@@ -120,6 +120,39 @@ def run_local(tasks: list, out: str, workers: int, advance, runtime=None) -> Non
         pool.join()
 
 
+def _init_plain():
+    interrupts.worker_signals()
+
+
+def pool_map(fn, args: list[tuple], workers: int) -> list:
+    """fn(*a) for every a in args on a forkserver pool of one-threaded processes (as the build's
+    units run), results in order; workers = 1 runs them here. A Ctrl-C stops the pool and raises."""
+    if workers <= 1 or len(args) <= 1:
+        return [fn(*a) for a in args]
+    ctx = mp.get_context("forkserver")
+    saved = {k: os.environ.get(k) for k in ONE_THREAD}
+    os.environ.update(ONE_THREAD)
+    try:
+        with interrupts.held() as held, interrupts.sigint_ignored():
+            from multiprocessing import forkserver
+
+            forkserver.ensure_running()
+            pool = ctx.Pool(min(workers, len(args)), initializer=_init_plain)
+    finally:
+        for k, v in saved.items():
+            os.environ.pop(k) if v is None else os.environ.__setitem__(k, v)
+    try:
+        held.raise_if_any()
+        out = pool.starmap(fn, args, chunksize=1)
+        pool.close()
+        return out
+    except BaseException:
+        pool.terminate()
+        raise
+    finally:
+        pool.join()
+
+
 def run_ray(tasks: list, out: str, workers: int, advance, ex) -> None:
     from .ray_executor import run_ray as run
 

@@ -15,13 +15,12 @@ import math
 
 import numpy as np
 
-# two-sided 97.5 % quantiles of Student's t by degrees of freedom (1 … 30), then the normal's
-_T975 = [12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145, 2.131,
-         2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042]
-
 
 def t975(df: int) -> float:
-    return _T975[df - 1] if 1 <= df <= len(_T975) else 1.96
+    """Student's t 97.5 % quantile at `df` degrees of freedom (scipy.stats), at every seed count."""
+    from scipy import stats
+
+    return float(stats.t.ppf(0.975, df))
 
 
 def t_interval(values) -> tuple[float, float, float]:
@@ -43,23 +42,14 @@ def paired_interval(a, b) -> tuple[float, float, float]:
     return t_interval(d)
 
 
-def ranks(v: np.ndarray) -> np.ndarray:
-    """Average ranks (ties share their mean rank), as Spearman's ρ needs."""
-    v = np.asarray(v, np.float64)
-    order = np.argsort(v, kind="stable")
-    r = np.empty(len(v))
-    r[order] = np.arange(len(v), dtype=np.float64)
-    for x in np.unique(v):
-        tie = v == x
-        r[tie] = r[tie].mean()
-    return r
-
-
 def spearman(x, y) -> float:
-    rx, ry = ranks(x), ranks(y)
-    if rx.std() == 0 or ry.std() == 0:
+    """Spearman's ρ (scipy.stats.spearmanr: average ranks for ties); NaN when either side is constant."""
+    from scipy import stats
+
+    x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+    if np.ptp(x) == 0 or np.ptp(y) == 0:
         return float("nan")
-    return float(np.corrcoef(rx, ry)[0, 1])
+    return float(stats.spearmanr(x, y).statistic)
 
 
 def spearman_interval(x, per_seed: np.ndarray, n_boot: int = 2000, seed: int = 0) -> tuple[float, float, float]:

@@ -105,8 +105,8 @@ def stats_figure(tab: pa.Table):
     return fig
 
 
-EVAL_COLUMNS = ["n_pairs", "num_corr", "ap", "auc5", "auc10", "auc20", "auc5_ransac", "auc10_ransac", "auc20_ransac",
-                "precision", "recall", "f1", "f1_logit"]
+EVAL_COLUMNS = ["n_pairs", "num_corr", "ap", "auc5", "auc10", "auc20", "failures_dlt", "auc5_ransac", "auc10_ransac",
+                "auc20_ransac", "failures_ransac", "precision", "recall", "f1", "f1_logit"]
 
 
 def _cell(v) -> str:
@@ -118,12 +118,17 @@ def eval_table(rep: dict, checkpoint) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    tab = Table(title=f"eval {checkpoint}", caption=f"overlap with training data: {rep.get('overlap') or 'none'}")
-    tab.add_column("source")
+    pose = rep.get("pose") or {}
+    est = f"; robust columns: {pose.get('estimator')} (threshold {pose.get('threshold_px') or pose.get('threshold')}" \
+          f"{' px' if pose.get('threshold_px') else ''})" if pose else ""
+    tab = Table(title=f"eval {checkpoint}",
+                caption=f"overlap with training data: {rep.get('overlap') or 'none'}{est}; failures counted as misses")
+    cols = [*rep["per_source"].items(), ("overall", rep["overall"])]
+    tab.add_column("metric")
+    for src, _ in cols:  # one column per source: the table stays readable in an 80-column terminal
+        tab.add_column(src, justify="right")
     for c in EVAL_COLUMNS:
-        tab.add_column(c, justify="right")
-    for src, r in [*rep["per_source"].items(), ("overall", rep["overall"])]:
-        tab.add_row(src, *[_cell(r.get(c)) for c in EVAL_COLUMNS])
+        tab.add_row(c, *[_cell(r.get(c)) for _, r in cols])
     Console().print(tab)
 
 

@@ -117,11 +117,13 @@ def test_the_controlled_mix_reads_the_requested_outlier_ratio(tmp_path):
         assert len(ratios) == 6 and abs(np.mean(ratios) - r) <= 0.01, (r, ratios)
 
 
-def test_seeds_needed_follows_the_power_formula():
+def test_seeds_needed_follows_the_paired_t_power_formula():
+    """Hand computation: paired SD 0.7 points, Δ = 1 point. S = 6: (t.975,5 = 2.571 + t.80,5 = 0.920)
+    × 0.7 / √6 = 0.998 ≤ 1; S = 5: (2.776 + 0.941) × 0.7 / √5 = 1.163 > 1."""
     from dcorr.pipelines.ablate import seeds_needed
 
-    assert seeds_needed(0.007, 0.01) == 8  # the issue's example: σ 0.7 AP points, Δ = 1 point → ≈ 8
-    assert seeds_needed(0.007, 0.02) == 2
+    assert seeds_needed(0.007, 0.01) == 6
+    assert seeds_needed(0.007, 0.02) == 4  # S = 4: (3.182 + 0.978) × 0.7 / 2 = 1.456 ≤ 2; S = 3: 2.23 > 2
     assert seeds_needed(0.0, 0.01) == 2
 
 
@@ -148,27 +150,59 @@ def test_ablate_same_putative_arms_mix_intervals_and_resume(tmp_path):
     doc = json.loads((out / "ablation.json").read_text())
     res = {r["setting"]: r for r in doc["rows"]}
     assert doc["endpoint"] == "ap"
-    assert list(res) == ["none", "sift-nn", "sift-nn+ransac", "sift-nn+gt@0.25", "sift-nn+gt"]
+    assert list(res) == ["none", "none+copy", "sift-nn", "sift-nn+ransac", "sift-nn+gt@0.25", "sift-nn+gt",
+                         "sift-nn+gt@1.0"]
     # one build serves every same-putative arm; what each arm read is measured, in the order asked
     assert len(list((out / "data").glob("pre-*"))) == 1
     assert res["sift-nn"]["input_outlier_gt"] > res["sift-nn+ransac"]["input_outlier_gt"] > 0
     assert abs(res["sift-nn+gt@0.25"]["input_outlier_gt"] - 0.25) <= 0.01
     assert res["sift-nn+gt"]["input_outlier_gt"] == 0.0
+    assert res["sift-nn+gt@1.0"]["input_outlier_gt"] == 1.0  # the positive control: the same putatives, all false
     for name, r in res.items():
         assert r["seeds"] == 2 and r["eval_pairs"] > 0 and 0 <= r["value"] <= 1
         assert r["value_lo"] <= r["value"] <= r["value_hi"]
         if name != "none":
             assert r["vs_none_lo"] <= r["vs_none"] <= r["vs_none_hi"] and r["vs_none_seeds"] == 2
-    assert doc["spearman"]["arms"] == 4
+        if name not in ("none", "none+copy", "sift-nn+gt"):  # paired with the GT arm seed by seed
+            assert r["vs_gt_seeds"] == 2 and r["vs_copy_seeds"] == 2
+        if name != "none":  # every arm with a CorrMAE: its held-out reconstruction against copy-nearest
+            assert r["rec_over_copy"] == pytest.approx(r["rec"] / r["rec_copy_nearest"])
+    assert doc["spearman"]["arms"] == 5
+    pc = doc["positive_control"]
+    assert pc["delta"] == pytest.approx(res["sift-nn+gt@1.0"]["vs_gt"]) and pc["seeds"] == 2
     md = (out / "ablation.md").read_text()
-    assert "no pre-training" in md and "GT inliers" in md and "Spearman" in md
+    assert md.startswith("Positive control") and "copy-init" in md and "GT inliers" in md and "Spearman" in md
     assert (out / "ablation_ap.png").stat().st_size > 1000
     mtimes = {p.name: p.stat().st_mtime_ns for p in (out / "cells").glob("*.json")}
-    assert len(mtimes) == 10
+    assert len(mtimes) == 14
     dcorr(*args)  # re-run: finished cells are reused, not recomputed
     assert {p.name: p.stat().st_mtime_ns for p in (out / "cells").glob("*.json")} == mtimes
     pilot = dcorr(*ABLATE, "--matchers", "sift-nn", "--seeds", "2", "--out", str(out), "--pilot").stdout
-    assert "σ_seed" in pilot and "seeds per arm" in pilot  # the pilot reuses the no-pre-training cells
+    assert "4 seeds" in pilot and "paired difference (sift-nn+gt@1.0 − sift-nn+gt)" in pilot
+    assert len(list((out / "cells").glob("sift-nn_gt-s*.json"))) == 4  # the pilot's 4 seeds; 2 reused
+
+
+@pytest.mark.slow
+def test_the_copy_init_control_starts_from_the_pretrained_arms_init(tmp_path):
+    """The copy-init row's --init is the CorrMAE a pre-training run of the same seed starts from: its
+    parameters equal those of a 1-step run at lr 1e-12 (BatchNorm buffers move in a forward; weights
+    by ~1e-12)."""
+    import torch
+
+    from dcorr.pipelines.ablate import _untrained_init
+    from dcorr.pipelines.conf import AblateConf
+
+    data = tmp_path / "d"
+    dcorr("build", "--source", "synthetic:small@1", "--out", str(data), "--max-pairs", "4", "--quiet", "--workers", "1")
+    conf = AblateConf(("synthetic:small@1",), ("sift-nn",), (), (), preset="tiny")
+    init = torch.load(_untrained_init(tmp_path / "abl", conf, seed=3), weights_only=True)["model"]
+    dcorr("pretrain", "--shards", str(data), "--out", str(tmp_path / "p"), "--preset", "tiny", "--steps", "1",
+          "--lr", "1e-12", "--seed", "3", "--quiet")
+    ran = torch.load(tmp_path / "p" / "last.ckpt", weights_only=True)["model"]
+    params = [k for k in init if not k.endswith(("running_mean", "running_var", "num_batches_tracked"))]
+    assert len(params) > 20
+    for k in params:
+        torch.testing.assert_close(init[k], ran[k], rtol=0, atol=1e-9)
 
 
 @pytest.mark.slow
@@ -198,3 +232,15 @@ def test_ablate_flags_reach_each_split_and_stage():
     from dcorr.pipelines.conf import AblateConf
 
     assert {o.key for o in collect(AblateConf)} >= {"seeds", "endpoint"}
+
+
+def test_t_intervals_use_t_at_every_seed_count_beyond_30():
+    """The old table switched to 1.96 above 30 seeds (too narrow); scipy's t: 2.0395 at 31 degrees."""
+    from scipy import stats
+
+    from dcorr.pipelines.intervals import t975
+
+    assert t975(31) == pytest.approx(2.0395, abs=1e-4) and t975(31) > 1.96
+    v = np.random.default_rng(0).normal(0, 1, 40)
+    m, lo, hi = t_interval(v)
+    assert hi - m == pytest.approx(stats.t.ppf(0.975, 39) * v.std(ddof=1) / np.sqrt(40))

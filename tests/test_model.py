@@ -14,7 +14,8 @@ from dcorr.model.blocks import knn
 from dcorr.model.encoders import SpectralGCN
 from dcorr.model.geometry import sym_epipolar, weighted_eight_point
 from dcorr.model.losses import classification_loss, essential_loss
-from dcorr.model.metrics import oanet_map, pose_auc, pose_error, pose_from_essential, precision_recall_f1
+from dcorr.model import pose
+from dcorr.model.metrics import oanet_map, pose_auc, pose_error, precision_recall_f1
 from dcorr.model.pruner import load_encoder_weights
 from helpers import synthetic_correspondences
 
@@ -44,8 +45,7 @@ def test_weighted_eight_point_recovers_E_exactly(seed):
     E = weighted_eight_point(x, w)[0].numpy()
     assert min(np.abs(E - E_gt).max(), np.abs(E + E_gt).max()) < 1e-8
     # and the pose decomposed from it is exact
-    Rr, tr = pose_from_essential(E, corr[inl, :2], corr[inl, 2:])
-    assert pose_error(R, t, Rr, tr) < 1e-4
+    assert pose_error(R, t, pose.from_essential(E, corr[inl, :2], corr[inl, 2:])) < 1e-4
 
 
 def test_sym_epipolar_matches_float64_reference():
@@ -77,9 +77,9 @@ def test_pose_error_definition():
 
     R10 = cv2.Rodrigues(np.array([0, 0, np.radians(10)]))[0]
     t = rng.normal(size=3)
-    assert pose_error(R, t, R10, t) == pytest.approx(10.0, abs=1e-9)
-    assert pose_error(R, t, R, -t) == pytest.approx(0.0, abs=1e-6)  # the sign of t is not observable
-    assert pose_error(R, t, None, None) == float("inf")
+    assert pose_error(R, t, pose.PoseEstimate(R10, t)) == pytest.approx(10.0, abs=1e-9)
+    assert pose_error(R, t, pose.PoseEstimate(R, -t)) == pytest.approx(0.0, abs=1e-6)  # the sign of t is not observable
+    assert pose_error(R, t, pose.failed("no model")) == float("inf")
 
 
 def test_precision_recall_f1():
@@ -367,8 +367,7 @@ def test_tiny_pruner_overfits_a_fixed_batch():
     errs = []
     for b, (corr, inl, R, t) in enumerate(pairs):
         E = out["e_hat"][b].double().numpy()
-        Rr, tr = pose_from_essential(E, corr[inl, :2], corr[inl, 2:])
-        errs.append(pose_error(R, t, Rr, tr))
+        errs.append(pose_error(R, t, pose.from_essential(E, corr[inl, :2], corr[inl, 2:])))
     print(f"tiny pruner: stage-1 accuracy {acc:.3f}, pose errors {np.round(errs, 2)}")
     assert acc > 0.95
     assert max(errs) < 5.0

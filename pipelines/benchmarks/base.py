@@ -1,0 +1,23 @@
+"""A protocol's settings (the registry and one module per protocol: this package's __init__)."""
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+from dcorr.model.conf import PoseConf
+
+
+@dataclass(frozen=True)
+class Protocol:
+    name: str
+    pose: PoseConf
+    resize: int  # the matcher's input long side (px; 0 = original size)
+    table: str  # "auc" | "map": what the paper's table reports first
+    reference: str  # where the settings come from
+
+    def pose_with(self, given: dict) -> PoseConf:
+        """The protocol's estimator settings with the options given on the command line (PoseConf field
+        names; None = not given). A normalised threshold given alone replaces a pixel rule."""
+        given = {k: v for k, v in given.items() if v is not None}
+        if "threshold" in given and "threshold_px" not in given:
+            given["threshold_px"] = None
+        return replace(self.pose, **given)
