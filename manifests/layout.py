@@ -13,7 +13,8 @@
                                   lease object naming pid, host and start, refreshed while the build runs
 
 DIR may be a local folder or an object-store URL (`store.py`); for a URL the `.tmp` staging, the
-SfM and COLMAP work happen in a local folder (`$DCORR_STAGING`, default the system temp dir).
+SfM and COLMAP work happen in a local folder private to the build's processes (made fresh under
+`$DCORR_STAGING`, default the system temp dir).
 A unit is `<source id>-u<chunk>` (source id `s003-visp_cube`), a pair key `<source id>-<i>-<j>`;
 keys never contain dots (webdataset splits member names at the first dot). Every shard name a
 manifest gives must be a plain `<unit>-NNN.tar`: a reader never follows `../` out of DIR.
@@ -31,6 +32,7 @@ import tempfile
 import threading
 import time
 from contextlib import contextmanager
+from functools import cached_property
 from pathlib import Path
 
 from .errors import DatasetError
@@ -50,6 +52,12 @@ BROKEN_PREFIX = ".broken-"
 # everything dcorr may write into DIR: --overwrite removes these and nothing else
 OWN = frozenset({DATASET_JSON, SHARDS, MANIFESTS, SOURCES, SFM, TMP, LOCK, CARD, CARD_PLOT, f".{DATASET_JSON}.tmp",
                  f".{CARD}.tmp", f".{CARD_PLOT}.tmp"})
+
+# what a published dataset holds (`dcorr card` prints an `hf upload` that sends these and nothing else: not
+# .lock — a pid and host —, .tmp, moved-aside manifests, SfM work or conversions with local paths)
+PUBLIC = (CARD, CARD_PLOT, DATASET_JSON, f"{SHARDS}/*.tar", f"{MANIFESTS}/*.parquet")
+PRIVATE = (".*", "*/.*")  # hidden names anywhere: locks, temp files, `.broken-*` manifests
+CARD_MARK = "<!-- written by dcorr card: dcorr replaces this file when the card is made again -->"
 
 KEY_RE = re.compile(r"^[A-Za-z0-9_-]+$")
 SHARD_RE = re.compile(r"^(?P<unit>[A-Za-z0-9_-]+)-(?P<part>\d{3})\.tar$")
@@ -115,10 +123,48 @@ def source_of_shard(name: str) -> str | None:
     return u.group("source") if u else m.group("unit")
 
 
+STAGING_ENV = "DCORR_STAGING_SESSION"  # the process tree's private staging folder (set for worker processes)
+
+
+def _private(path: str | None) -> Path | None:
+    """`path` if it is a real folder (not a link) this user owns that nobody else may enter."""
+    if not path:
+        return None
+    try:
+        st = os.lstat(path)
+    except OSError:
+        return None
+    ok = stat.S_ISDIR(st.st_mode) and st.st_uid == os.getuid() and not (st.st_mode & 0o077)
+    return Path(path) if ok else None
+
+
+def _session() -> Path:
+    """This build's private staging folder: made fresh (mkdtemp: 0700, an unpredictable name) under
+    $DCORR_STAGING or the system temp dir, and inherited by its worker processes through the
+    environment — never a predictable shared path another user could plant links in."""
+    got = _private(os.environ.get(STAGING_ENV))
+    if got is None:
+        base = os.environ.get("DCORR_STAGING") or tempfile.gettempdir()
+        os.makedirs(base, exist_ok=True)
+        got = Path(tempfile.mkdtemp(prefix="dcorr-staging-", dir=base))
+        os.environ[STAGING_ENV] = str(got)
+        import atexit
+        import shutil
+
+        atexit.register(shutil.rmtree, got, True)  # the creating process removes it (workers end first)
+    return got
+
+
 def staging_root(url: str) -> Path:
-    """The local folder a build into an object store works in (temp units, SfM, conversions)."""
-    base = Path(os.environ.get("DCORR_STAGING") or Path(tempfile.gettempdir()) / "dcorr-staging")
-    return base / hashlib.sha1(url.encode()).hexdigest()[:16]
+    """The local folder a build into an object store works in (temp units, SfM, conversions): one
+    per URL inside this process tree's private session folder."""
+    d = _session() / hashlib.sha1(url.encode()).hexdigest()[:16]
+    try:
+        os.mkdir(d, 0o700)
+    except FileExistsError:
+        if not stat.S_ISDIR(os.lstat(d).st_mode):
+            raise DatasetError(f"{d}: not a folder (the staging folder of {url})") from None
+    return d
 
 
 class Layout:
@@ -131,7 +177,12 @@ class Layout:
         self.remote = self.store.remote
         self.url = self.store.root
         self.root = Path(self.store.root) if not self.remote else None
-        self.work = self.root if not self.remote else staging_root(self.url)
+
+    @cached_property
+    def work(self) -> Path:
+        """Where local work happens: the root, or (an object store) this build's staging folder,
+        made only when a writer asks for it."""
+        return self.root if not self.remote else staging_root(self.url)
 
     def __eq__(self, other) -> bool:
         return isinstance(other, Layout) and other.url == self.url
@@ -209,15 +260,16 @@ class Layout:
     def check_own_entries(self) -> None:
         """dcorr's own entries must be what dcorr makes (a folder or a file), never a symlink: a
         planted `.lock` or `.tmp` link would send dcorr's writes elsewhere."""
-        if self.remote or not self.root.is_dir():
+        folder = self.work  # the dataset folder, or an object-store root's local staging folder
+        if not folder.is_dir():
             return
         for name in OWN:
             try:
-                mode = os.lstat(self.root / name).st_mode
+                mode = os.lstat(folder / name).st_mode
             except FileNotFoundError:
                 continue
             if stat.S_ISLNK(mode):
-                raise DatasetError(f"{self.root / name} is a symlink: dcorr never writes through one (remove it)")
+                raise DatasetError(f"{folder / name} is a symlink: dcorr never writes through one (remove it)")
 
     def write_json(self, rel: str, doc) -> None:
         self.store.write_bytes(rel, json.dumps(doc, indent=2, sort_keys=True).encode())

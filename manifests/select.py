@@ -11,6 +11,7 @@ and seed, count=1000 ⊂ count=2000 ⊂ …: nested subsets for scale studies, a
 from __future__ import annotations
 
 import hashlib
+import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -19,7 +20,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from .errors import DatasetError, DcorrError
-from .layout import SHARDS, Layout, check_shard_name, write_json
+from .layout import SHARDS, Layout, check_shard_name
 from .reader import Dataset, local_path
 from .store import is_url, open_regular, parse_json
 
@@ -111,7 +112,7 @@ def select(roots: list[str | Path], sel: Selection) -> pa.Table:
     return t
 
 
-def write_subset(roots, sel: Selection, out: Path, expr: str = "") -> dict:
+def write_subset(roots, sel: Selection, out: str, expr: str = "") -> dict:
     """A subset file: the selection, and per shard path the keys to read."""
     t = select(roots, sel)
     by_shard: dict[str, list[str]] = {}
@@ -120,9 +121,9 @@ def write_subset(roots, sel: Selection, out: Path, expr: str = "") -> dict:
     roots = [str(r) if is_url(str(r)) else str(Path(r).resolve()) for r in roots]
     doc = {"format": "dcorr-subset/1", "expr": expr, "selection": asdict(sel), "datasets": roots,
            "pairs": len(t), SHARDS: {k: sorted(v) for k, v in sorted(by_shard.items())}}
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    write_json(out, doc)
+    from .output import write_file
+
+    write_file(str(out), json.dumps(doc, indent=2, sort_keys=True).encode(), "--out")
     return doc
 
 

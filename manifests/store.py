@@ -25,8 +25,26 @@ URL_RE = re.compile(r"^(?P<scheme>[A-Za-z][A-Za-z0-9+.-]+)://")
 REMOTE_SCHEMES = ("s3", "gs", "gcs", "az", "abfs", "memory")  # fsspec object stores dcorr writes to
 
 
+SCHEME_PART = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]+:$")  # a first path part like "s3:" (a URL that lost its //)
+
+
 def is_url(root) -> bool:
     return isinstance(root, str) and URL_RE.match(root) is not None and not root.startswith("file://")
+
+
+def scheme_like(path) -> bool:
+    """A local path whose first part looks like a URL scheme (`s3:/bkt/x`): pathlib turns
+    `s3://bkt/x` into that, and writing there would make a local folder named `s3:`."""
+    s = str(path)
+    return not is_url(s) and SCHEME_PART.match(s.split("/", 1)[0]) is not None
+
+
+def check_not_scheme_like(path, what: str = "path") -> None:
+    if scheme_like(path):
+        first = str(path).split("/", 1)[0]
+        raise DatasetError(f"{what} {path}: its first part {first!r} looks like a URL scheme whose '//' was lost "
+                           f"(pathlib does that to '{first}//…'): give the URL as a string, e.g. "
+                           f"{first}//{str(path).split('/', 1)[-1].lstrip('/')}, or ./{path} for a local folder")
 
 
 def _local(root) -> str:
@@ -46,8 +64,11 @@ class Store:
                 raise DatasetError(f"{self.url}: dcorr reads and writes datasets on local paths and object stores "
                                    f"({', '.join(s + '://' for s in REMOTE_SCHEMES)}), not {scheme}://")
             self.root = self.url.rstrip("/")
+            if not self.root.split("://", 1)[1].strip("/"):
+                raise DatasetError(f"{self.url}: no bucket after {scheme}:// (e.g. {scheme}://BUCKET/PREFIX)")
         else:
             self.root = _local(self.url)
+            check_not_scheme_like(self.root, "the path")
 
     def __repr__(self) -> str:
         return f"Store({self.url!r})"
@@ -251,4 +272,5 @@ def local_root(root) -> Path | None:
     return None if is_url(str(root)) else Path(_local(root))
 
 
-__all__ = ["Store", "create_new", "is_url", "local_root", "open_regular", "parse_json"]
+__all__ = ["Store", "check_not_scheme_like", "create_new", "is_url", "local_root", "open_regular", "parse_json",
+           "scheme_like"]

@@ -33,8 +33,11 @@ def is_run(path: Path) -> bool:
 
 
 def check_out(out: Path, shards) -> None:
-    """The run folder is not a dataset (nor inside one) and holds none of the training shards."""
-    here = out.resolve()
+    """The run folder is a local path (never a URL, nor a path like `s3:/b/x`), not a dataset (nor
+    inside one)."""
+    from dcorr.manifests.output import local_out
+
+    here = local_out(out, "--out", "dcorr build, select --out, stats --plot and show --out").resolve()
     for p in (here, *here.parents):
         if p.is_dir() and Layout(p).is_dataset():
             raise RunError(f"--out {out} is {'inside ' if p != here else ''}the dcorr dataset {p}: a run folder "

@@ -260,9 +260,11 @@ def _run_cells(conf: AblateConf, out: Path, settings: list[str], seeds: list[int
 
 def main(conf: AblateConf, out: Path, quiet: bool = False) -> Path:
     """Run (or resume) the ablation; returns DIR/ablation.md."""
+    from dcorr.manifests.output import local_out
+
     from .ablate_report import write_outputs
 
-    out = Path(out)
+    out = local_out(out)
     data = _prepare(conf, out, quiet)
     settings = _settings(conf, data["pre_has_gt"])
     rows = _run_cells(conf, out, settings, [conf.seed + k for k in range(conf.seeds)], data, quiet)

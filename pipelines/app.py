@@ -13,6 +13,17 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_
                   help="dcorr: build, inspect and train on two-view correspondence datasets.")
 
 
+REMOTE_OUTPUTS = "build, refilter, card, select --out, stats --plot and show --out"
+
+
+def local_out_path(value: str):
+    """Typer parser of a local-folder --out (runs, ablations, benchmarks, imports): sees the raw string,
+    so an s3://… URL is refused as such instead of becoming a folder named `s3:`."""
+    from dcorr.manifests.output import local_out
+
+    return local_out(value, "--out", REMOTE_OUTPUTS)
+
+
 def fail(msg: str, code: int = 2):
     """Stop the command with one line (2: the user's input; 1: a check that found problems)."""
     err = DcorrError(msg)

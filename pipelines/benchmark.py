@@ -158,9 +158,11 @@ def run(source: str, rows: list[Row], proto: Protocol, out: Path, pose_given: di
         seed: int = 0, workers: int | None = None, device: str = "auto", num_corr: int | None = None,
         quiet: bool = False) -> dict:
     """Build each row's matches, score every pair, write the outputs; returns benchmark.json's doc."""
+    from dcorr.manifests.output import local_out
+
     from .benchmark_report import write_outputs
 
-    out = Path(out)
+    out = local_out(out)
     pconf = proto.pose_with(pose_given)
     side = proto.resize if resize is None else resize
     per_row: dict[str, list[dict]] = {}

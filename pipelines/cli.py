@@ -100,7 +100,8 @@ def stats(
     by: Annotated[str,
                   typer.Option(help="comma-separated manifest columns, e.g. matcher,source,gate,overlap")] = "matcher",
     as_json: Annotated[bool, typer.Option("--json", help="print JSON (stable keys, 4 decimals)")] = False,
-    plot: Annotated[Optional[Path], typer.Option(help="write a PNG of outlier-ratio histograms")] = None,
+    plot: Annotated[Optional[str], typer.Option(help="write a PNG (GT and estimated outlier-ratio histograms, "
+                                                "status counts): a path or an object-store URL")] = None,
 ):
     """What datasets hold, from the manifests: pairs by status and gate, counts, outlier ratios (est. and GT)."""
     from dcorr.manifests import stats as st
@@ -110,7 +111,7 @@ def stats(
     tab = st.load(roots)
     rep = st.compute(tab, [b for b in by.split(",") if b])
     if plot:
-        stats_plot(tab, plot)
+        plot = stats_plot(tab, plot)
     if as_json:
         typer.echo(json.dumps(st.rounded(rep), indent=2, sort_keys=True))
         _notes(roots)
@@ -135,7 +136,7 @@ def _notes(roots: list[str]) -> None:
                        "faster", err=True)
 
 
-def _list(root: Path, sort, status, limit) -> None:
+def _list(root: str, sort, status, limit) -> None:
     from .show import list_keys
 
     rows = list_keys(root, sort, status, limit)
@@ -159,9 +160,10 @@ def _said(res: dict) -> str:
 def show(
     root: Annotated[str, typer.Argument(help="dataset folder or URL")],
     key: Annotated[Optional[str], typer.Argument(help="pair key; none: list keys")] = None,
-    out: Annotated[Optional[Path],
-                   typer.Option(help="PNG to write (default KEY.png); a folder with --worst/--best")] = None,
-    kept_only: Annotated[bool, typer.Option(help="draw the kept matches only (coloured by truth under GT)")] = False,
+    out: Annotated[Optional[str], typer.Option(help="PNG to write (default KEY.png); a folder with --worst/--best; a "
+                                               "path or an object-store URL")] = None,
+    lines: Annotated[str, typer.Option(help="all (every putative) | kept (the kept set) | gt (the GT-true set); "
+                                       "coloured by truth under GT")] = "all",
     max_lines: Annotated[int, typer.Option(min=1, help="draw at most this many matches (seeded sample)")] = 400,
     seed: Annotated[int, typer.Option(min=0)] = 0,
     worst: Annotated[Optional[int], typer.Option(min=1,
@@ -174,18 +176,18 @@ def show(
     limit: Annotated[int, typer.Option(min=1, help="listing: rows shown")] = 50,
 ):
     """Draw a pair (all putatives, true green / false red / unlabelled grey under GT), list keys, or draw extremes."""
-    kw = dict(max_lines=max_lines, seed=seed, kept_only=kept_only)
+    kw = dict(max_lines=max_lines, seed=seed, lines=lines)
     if worst or best:
         from .show import render_extremes
 
-        for res in render_extremes(root, worst or best, bool(worst), out or Path("show"), **kw):
+        for res in render_extremes(root, worst or best, bool(worst), out or "show", **kw):
             typer.echo(_said(res))
     elif key is None:
         _list(root, sort, status, limit)
     else:
         from .show import render
 
-        typer.echo(_said(render(root, key, out or Path(f"{key}.png"), **kw)))
+        typer.echo(_said(render(root, key, out or f"{key}.png", **kw)))
 
 
 @app.command()
@@ -207,8 +209,8 @@ def card(root: Annotated[str, typer.Argument(help="a finished dataset folder or 
     from .card import card as run
 
     res = run(root, license, name)
-    typer.echo(f"{res['readme']}: {res['pairs']} pairs; plot {res['plot']} (push: huggingface-cli upload REPO {root} "
-               "--repo-type dataset)")
+    typer.echo(f"{res['readme']}: {res['pairs']} pairs; plot {res['plot']}\npublish the public files only: "
+               f"{res['upload']}")
 
 
 def refilter(**kw):
@@ -246,7 +248,8 @@ def select_cmd(
     datasets: Annotated[list[str], typer.Argument(help="dataset folders or URLs")],
     select: Annotated[str, typer.Option("--select", help="e.g. 'domain=indoor,outdoor;matcher=sift-nn;"
                                         "outlier_gt=0.2:0.9;count=1000;seed=0'")],
-    out: Annotated[Optional[Path], typer.Option(help="write a subset file (for --subset)")] = None,
+    out: Annotated[Optional[str], typer.Option(help="write a subset file (for --subset): a path or an object-store "
+                                               "URL")] = None,
     show_keys: Annotated[int, typer.Option(min=0, help="preview: print this many of the selected keys")] = 5,
 ):
     """Preview or save a subset of ok pairs chosen over the manifests (no rebuild, no shard reads)."""

@@ -11,7 +11,7 @@ import typer
 
 from dcorr.model.conf import PoseConf
 
-from .app import app
+from .app import app, local_out_path
 from .benchmarks import NAMES
 from .options import collect, typer_parameter
 
@@ -59,7 +59,8 @@ def _signature() -> inspect.Signature:
             "sift-nn"),
         opt("protocol", Annotated[str, typer.Option(help=" | ".join(NAMES) + ": estimator, threshold rule, "
                                                     "matcher input size, AUC or mAP first")], "superglue"),
-        opt("out", Annotated[Path, typer.Option(help="benchmark folder (builds under DIR/data are reused)")]),
+        opt("out", Annotated[Path, typer.Option(parser=local_out_path, help="benchmark folder (builds under DIR/data "
+                                                "are reused)")]),
         opt("resize", Annotated[Optional[int], typer.Option(min=0, help="matcher input long side (px; 0 = "
                                                             "original; default: the protocol's)")], None),
         opt("num_corr", Annotated[Optional[int], typer.Option(min=8, help="pruner rows: N putatives (default: "

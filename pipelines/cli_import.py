@@ -7,7 +7,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from .app import app, fail
+from .app import app, fail, local_out_path
 
 import_app = typer.Typer(help="Convert posed layouts, COLMAP / MegaDepth models and HDF5 dumps.", no_args_is_help=True)
 app.add_typer(import_app, name="import")
@@ -67,7 +67,7 @@ def weights_install(dest: Annotated[Optional[Path],
 
 @import_app.command("tum")
 def import_tum(root: Annotated[Path, typer.Argument(help="TUM RGB-D sequence folder")],
-               out: Annotated[Path, typer.Option(help="posed JSON to write")],
+               out: Annotated[Path, typer.Option(parser=local_out_path, help="posed JSON to write")],
                sensor: Annotated[str, typer.Option(help="fr1 | fr2 | fr3 (intrinsics)")] = "fr1"):
     """TUM RGB-D (rgb.txt, depth.txt, groundtruth.txt) → posed JSON (use it as --source)."""
     from dcorr.datagen.importers import tum_to_posed
@@ -79,7 +79,7 @@ def import_tum(root: Annotated[Path, typer.Argument(help="TUM RGB-D sequence fol
 
 @import_app.command("scannet")
 def import_scannet(root: Annotated[Path, typer.Argument(help="ScanNet export (color/, depth/, pose/, intrinsic/)")],
-                   out: Annotated[Path, typer.Option()]):
+                   out: Annotated[Path, typer.Option(parser=local_out_path)]):
     """ScanNet SensReader export → posed JSON."""
     from dcorr.datagen.importers import scannet_to_posed
 
@@ -90,7 +90,7 @@ def import_scannet(root: Annotated[Path, typer.Argument(help="ScanNet export (co
 
 @import_app.command("stereo")
 def import_stereo(gt: Annotated[Path, typer.Argument(help="calibration JSON: K1 D1 K2 D2 R_1to2 t_1to2, pairs")],
-                  out: Annotated[Path, typer.Option()]):
+                  out: Annotated[Path, typer.Option(parser=local_out_path)]):
     """A calibrated stereo rig → posed JSON with left/right pairs."""
     from dcorr.datagen.importers import stereo_rig_to_posed
 
@@ -101,7 +101,8 @@ def import_stereo(gt: Annotated[Path, typer.Argument(help="calibration JSON: K1 
 @import_app.command("disparity")
 def import_disparity(left: Annotated[Path, typer.Argument()], right: Annotated[Path, typer.Argument()],
                      disparity: Annotated[Path, typer.Argument(help="left disparity image, 0 = unknown")],
-                     out: Annotated[Path, typer.Option()], scale: Annotated[float, typer.Option(min=1e-9)] = 1.0):
+                     out: Annotated[Path, typer.Option(parser=local_out_path)],
+                     scale: Annotated[float, typer.Option(min=1e-9)] = 1.0):
     """A rectified pair with a dense left disparity map → posed JSON."""
     from dcorr.datagen.importers import disparity_pair_to_posed
 
@@ -112,7 +113,7 @@ def import_disparity(left: Annotated[Path, typer.Argument()], right: Annotated[P
 @import_app.command("colmap")
 def import_colmap(model: Annotated[Path, typer.Argument(help="COLMAP sparse model folder")],
                   images: Annotated[Path, typer.Option(help="the images folder")],
-                  out: Annotated[Path, typer.Option()],
+                  out: Annotated[Path, typer.Option(parser=local_out_path)],
                   min_covisible: Annotated[int, typer.Option(min=1)] = 50):
     """A COLMAP model → posed JSON with covisibility pairs (and their overlap)."""
     from dcorr.datagen.importers import colmap_to_posed
@@ -124,7 +125,7 @@ def import_colmap(model: Annotated[Path, typer.Argument(help="COLMAP sparse mode
 @import_app.command("megadepth")
 def import_megadepth(root: Annotated[Path, typer.Argument(help="MegaDepth root (Undistorted_SfM/, MegaDepth_v1/)")],
                      scene: Annotated[str, typer.Option(help="scene id, e.g. 0015")],
-                     out: Annotated[Path, typer.Option(help="posed JSON to write")],
+                     out: Annotated[Path, typer.Option(parser=local_out_path, help="posed JSON to write")],
                      overlap: Annotated[str, typer.Option(help="keep covisibility overlaps in LO:HI")] = "0.1:0.7",
                      min_covisible: Annotated[int, typer.Option(min=1)] = 50):
     """A MegaDepth scene (undistorted SfM + h5 depth maps) → posed JSON with K, pose, depth and overlap pairs."""
@@ -141,7 +142,7 @@ def import_megadepth(root: Annotated[Path, typer.Argument(help="MegaDepth root (
 def import_pairs(pairs: Annotated[Path, typer.Argument(help="pair list: img0 img1 rot0 rot1 K0(9) K1(9) T_0to1(16) "
                                                        "per line (SuperGlue / LoFTR: ScanNet-1500, YFCC)")],
                  images: Annotated[Path, typer.Option(help="the folder the list's image names are relative to")],
-                 out: Annotated[Path, typer.Option(help="posed JSON to write")],
+                 out: Annotated[Path, typer.Option(parser=local_out_path, help="posed JSON to write")],
                  resize: Annotated[Optional[tuple[int, int]], typer.Option(help="W H: resize every image (K "
                                                                            "scaled), e.g. 640 480 for ScanNet")] = None,
                  resize_max: Annotated[Optional[int], typer.Option(min=16, help="or: resize to this long side (YFCC: "
@@ -163,7 +164,7 @@ def import_megadepth_npz(npz: Annotated[Path, typer.Argument(help="LoFTR scene i
                                                              "megadepth_test_1500_scene_info/0015_0.1_0.3.npz")],
                          root: Annotated[Path, typer.Option(help="the folder image_paths are relative to (LoFTR's "
                                                             "data/megadepth/test)")],
-                         out: Annotated[Path, typer.Option(help="posed JSON to write")]):
+                         out: Annotated[Path, typer.Option(parser=local_out_path, help="posed JSON to write")]):
     """LoFTR's MegaDepth-1500 scene-info .npz → posed JSON with its pairs (read without unpickling)."""
     from dcorr.datagen.importers import megadepth_npz_to_posed
 
@@ -173,7 +174,7 @@ def import_megadepth_npz(npz: Annotated[Path, typer.Argument(help="LoFTR scene i
 
 @import_app.command("hdf5")
 def import_hdf5(path: Annotated[Path, typer.Argument(help="OANet/CLNet dump, e.g. yfcc-sift-2000-test.hdf5")],
-                out: Annotated[Path, typer.Option(help="dataset folder")]):
+                out: Annotated[Path, typer.Option(parser=local_out_path, help="dataset folder")]):
     """An OANet/CLNet HDF5 dump → dcorr shards + manifests (same sample contract, GT included)."""
     from dcorr.datagen.importers import hdf5_to_dataset
 
@@ -183,7 +184,8 @@ def import_hdf5(path: Annotated[Path, typer.Argument(help="OANet/CLNet dump, e.g
 
 @import_app.command("mvimgnet")
 def import_mvimgnet(root: Annotated[Path, typer.Argument(help="MVImgNet root (<category>/<object>/sparse/0, images/)")],
-                    out: Annotated[Path, typer.Option(help="folder for one posed JSON per object")],
+                    out: Annotated[Path, typer.Option(parser=local_out_path,
+                                                      help="folder for one posed JSON per object")],
                     max_objects: Annotated[Optional[int], typer.Option(min=1)] = None,
                     pairs_per_object: Annotated[Optional[int], typer.Option(min=1, help="seeded sample")] = None,
                     min_covisible: Annotated[int, typer.Option(min=1)] = 50,
@@ -197,7 +199,7 @@ def import_mvimgnet(root: Annotated[Path, typer.Argument(help="MVImgNet root (<c
 
 @import_app.command("arkit")
 def import_arkit(root: Annotated[Path, typer.Argument(help="an ARKitScenes capture (lowres_wide/, .traj, .pincam)")],
-                 out: Annotated[Path, typer.Option(help="posed JSON to write")],
+                 out: Annotated[Path, typer.Option(parser=local_out_path, help="posed JSON to write")],
                  max_dt: Annotated[float, typer.Option(min=0.0, help="frame–pose timestamp tolerance (s)")] = 0.005):
     """ARKit RGB-D (ARKitScenes layout) → posed JSON with K, pose (world-to-camera) and mm depth."""
     from dcorr.datagen.importers import arkit_to_posed

@@ -11,7 +11,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from .app import app, fail
+from .app import app, fail, local_out_path
 from .conf import SPLITS, AblateConf, BuildConf
 from .options import collect, make, shown_default, typer_parameter
 from .presets import options
@@ -31,7 +31,8 @@ SUBSET = P("subset", P.KEYWORD_ONLY, default=None, annotation=Annotated[Optional
 
 
 def _out(help_: str) -> P:
-    return P("out", P.KEYWORD_ONLY, annotation=Annotated[Path, typer.Option("--out", help=help_)])
+    return P("out", P.KEYWORD_ONLY, annotation=Annotated[Path, typer.Option("--out", help=help_,
+                                                                            parser=local_out_path)])
 
 
 def _shown(o) -> str:

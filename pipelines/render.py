@@ -60,14 +60,33 @@ def save_figure(fig, path, **kw) -> None:
         plt.close(fig)
 
 
-def stats_plot(tab: pa.Table, path: Path) -> None:
-    """`dcorr stats --plot`: stats_figure(tab) → path."""
-    save_figure(stats_figure(tab), path, dpi=110)
+def stats_plot(tab: pa.Table, path: str) -> str:
+    """`dcorr stats --plot`: stats_figure(tab) → a local path or an object-store URL."""
+    from dcorr.manifests.output import figure_bytes, write_file
+
+    return write_file(path, figure_bytes(stats_figure(tab), dpi=110), "--plot")
+
+
+def _hist(ax, groups: list[str], ratio: np.ndarray, what: str) -> None:
+    drawn = False
+    for g in sorted(set(groups)):
+        sel = np.array([x == g for x in groups], bool) & np.isfinite(ratio)
+        if sel.any():
+            ax.hist(ratio[sel], bins=np.linspace(0, 1, 21), alpha=0.55,
+                    label=f"{g} (n={sel.sum()}, mean {ratio[sel].mean():.2f})")
+            drawn = True
+    ax.set_xlabel(f"outlier ratio ({what})")
+    ax.set_ylabel("pairs")
+    ax.set_title(f"{what} outlier ratio per matcher")
+    if drawn:
+        ax.legend(fontsize=8)
+    else:
+        ax.text(0.5, 0.5, f"no {what} ratios (no pairs with them)", ha="center", va="center", transform=ax.transAxes)
 
 
 def stats_figure(tab: pa.Table):
-    """Outlier-ratio histograms per dataset × matcher (GT where known, else estimated) + pair counts
-    by status per dataset × matcher."""
+    """Outlier-ratio histograms per dataset × matcher, the GT ratio and the filter's estimate on their
+    own axes (pooled they cannot be told apart), and pair counts by status per dataset × matcher."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -76,31 +95,22 @@ def stats_figure(tab: pa.Table):
     ok = tab.filter(pc.equal(tab["status"], "ok"))
     multi = len(set(tab["dataset"].to_pylist())) > 1
     label = lambda d, m: f"{Path(d).name}: {m}" if multi else m  # noqa: E731
-    fig, (a1, a2) = plt.subplots(1, 2, figsize=(13, 4.8))
-    ratio = pc.coalesce(ok["outlier_ratio_gt"], ok["outlier_ratio_est"]).to_numpy(zero_copy_only=False).astype(float)
+    fig, (a1, a2, a3) = plt.subplots(1, 3, figsize=(18, 4.8))
     groups = [label(d, m) for d, m in zip(ok["dataset"].to_pylist(), ok["matcher"].to_pylist(), strict=False)]
-    for g in sorted(set(groups)):
-        sel = np.array([x == g for x in groups]) & np.isfinite(ratio)
-        if sel.any():
-            a1.hist(ratio[sel], bins=np.linspace(0, 1, 21), alpha=0.55,
-                    label=f"{g} (n={sel.sum()}, mean {ratio[sel].mean():.2f})")
-    a1.set_xlabel("outlier ratio (GT where known, else RANSAC estimate)")
-    a1.set_ylabel("pairs")
-    a1.legend(fontsize=8)
-    a1.set_title("outlier ratio per matcher")
+    for ax, col, what in ((a1, "outlier_ratio_gt", "GT"), (a2, "outlier_ratio_est", "estimated (filter)")):
+        _hist(ax, groups, ok[col].to_numpy(zero_copy_only=False).astype(float), what)
     rows = tab.group_by(["dataset", "matcher", "status"]).aggregate([("pair_key", "count")]).to_pylist()
     names = sorted({label(r["dataset"], r["matcher"]) for r in rows})
-    statuses = sorted({r["status"] for r in rows})
     bottom = np.zeros(len(names))
-    for s in statuses:
+    for st in sorted({r["status"] for r in rows}):
         v = np.array([sum(r["pair_key_count"] for r in rows
-                          if label(r["dataset"], r["matcher"]) == n and r["status"] == s)
+                          if label(r["dataset"], r["matcher"]) == n and r["status"] == st)
                       for n in names])
-        a2.barh(names, v, left=bottom, label=s)
+        a3.barh(names, v, left=bottom, label=st)
         bottom += v
-    a2.set_xlabel("pairs attempted")
-    a2.legend(fontsize=8)
-    a2.set_title("pairs by status, per dataset × matcher")
+    a3.set_xlabel("pairs attempted")
+    a3.legend(fontsize=8)
+    a3.set_title("pairs by status, per dataset × matcher")
     fig.tight_layout()
     return fig
 

@@ -6,14 +6,13 @@
 
 Drawing: both images side by side under a title with the counts (putatives, kept, GT outlier %,
 the kept set's precision / recall). With GT every putative is drawn, true green, false red,
-unlabelled grey; kept matches are drawn thicker (`--kept-only`: the kept set only). Without GT:
-kept green, rejected red. Lines are thin and translucent, the minority colour is drawn last (on
-top), and at most --max-lines are drawn, sampled with the seed. If the source images are gone,
+unlabelled grey; kept matches are drawn thicker (`--lines kept`: the kept set only, `--lines gt`:
+the GT-true set only). Without GT: kept green, rejected red. Lines are thin and translucent, the
+minority colour is drawn last (on top), and at most --max-lines are drawn, sampled with the seed in
+proportion to each colour. If the source images are gone,
 blank canvases of the recorded sizes are used (and the caller is told).
 """
 from __future__ import annotations
-
-from pathlib import Path
 
 import numpy as np
 import pyarrow.compute as pc
@@ -31,7 +30,7 @@ class ShowError(DcorrError):
     """Bad --out, unknown key, malformed sample: one line."""
 
 
-def list_keys(root: Path, sort: str | None = None, status: str | None = None, limit: int = 50) -> list[dict]:
+def list_keys(root: str, sort: str | None = None, status: str | None = None, limit: int = 50) -> list[dict]:
     """Manifest rows to print (pair_key, status, counts, outlier ratios), optionally filtered / sorted
     (descending) by a column."""
     t = Dataset(root).manifests(LIST_COLUMNS)
@@ -84,11 +83,16 @@ def _canvas(meta: dict) -> tuple[np.ndarray, int, bool]:
     return canvas, imgs[0].shape[1], all(found)
 
 
-def _classes(s: dict, kept_only: bool) -> tuple[list[tuple[tuple, np.ndarray]], str]:
+LINES = ("all", "kept", "gt")  # --lines: every putative, the kept set, the GT-true set
+
+
+def _classes(s: dict, lines: str) -> tuple[list[tuple[tuple, np.ndarray]], str]:
     """[(colour, indices)] to draw and the mode ('gt' | 'kept')."""
     kept = s["kept"]
     ok = truth(s)
-    base = kept if kept_only else np.ones(len(kept), bool)
+    if lines == "gt" and ok is None:
+        raise ShowError("--lines gt: this pair has no ground truth (use --lines kept or all)")
+    base = kept if lines == "kept" else (ok == 1) if lines == "gt" else np.ones(len(kept), bool)
     if ok is None:
         return [(GREEN, np.flatnonzero(kept)), (RED, np.flatnonzero(~kept & base))], "kept"
     return [(GREEN, np.flatnonzero(base & (ok == 1))), (RED, np.flatnonzero(base & (ok == 0))),
@@ -139,46 +143,51 @@ def _title(canvas, s: dict, mode: str, key: str) -> dict:
     return counts
 
 
-def _check_out(out: Path) -> Path:
+def _ext(out: str) -> str:
+    ext = "." + str(out).rsplit(".", 1)[-1].lower() if "." in str(out).rsplit("/", 1)[-1] else ""
+    if ext not in (".png", ".jpg", ".jpeg"):
+        raise ShowError(f"--out {out}: give a .png or .jpg file name")
+    return ext
+
+
+def render(root: str, key: str, out: str, max_lines: int = 400, seed: int = 0, lines: str = "all") -> dict:
+    """Draw and write `out` (a path or an object-store URL). Returns {'path', 'size', 'images_found',
+    'mode', 'drawn', 'counts'}."""
     import cv2
 
-    out = Path(out)
-    if not cv2.haveImageWriter(str(out)):
-        raise ShowError(f"--out {out}: OpenCV cannot write that image type (use .png or .jpg)")
-    return out
+    from dcorr.manifests.output import write_file
 
-
-def render(root: Path, key: str, out: Path, max_lines: int = 400, seed: int = 0, kept_only: bool = False) -> dict:
-    """Draw and write `out`. Returns {'path', 'size', 'images_found', 'mode', 'drawn', 'counts'}."""
-    import cv2
-
-    out = _check_out(out)
+    ext = _ext(out)
+    if lines not in LINES:
+        raise ShowError(f"--lines {lines!r}: one of {', '.join(LINES)}")
     try:
-        s = Dataset(Path(root)).sample(key)
+        s = Dataset(root).sample(key)
     except SampleError as e:
         raise ShowError(f"{key}: malformed sample ({e})") from None
     canvas, dx, found = _canvas(s["meta"])
-    classes, mode = _classes(s, kept_only)
+    classes, mode = _classes(s, lines)
     drawn = _draw(canvas, s["corr"], s["kept"], classes, dx, max_lines, seed)
     counts = _title(canvas, s, mode, key)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(out), canvas):
-        raise ShowError(f"--out {out}: could not write the image")
+    ok, data = cv2.imencode(ext, canvas)
+    if not ok:
+        raise ShowError(f"--out {out}: could not encode the image")
+    path = write_file(out, data.tobytes())
     names = {GREEN: "green", RED: "red", GREY: "grey"}
-    return {"path": str(out), "size": [canvas.shape[1], canvas.shape[0]], "images_found": found, "mode": mode,
+    return {"path": path, "size": [canvas.shape[1], canvas.shape[0]], "images_found": found, "mode": mode,
             "drawn": {names[c]: v for c, v in drawn.items()}, "n_drawn": sum(drawn.values()), "counts": counts}
 
 
-def render_extremes(root: Path, n: int, worst: bool, folder: Path, **kw) -> list[dict]:
+def render_extremes(root: str, n: int, worst: bool, folder: str, **kw) -> list[dict]:
     """The n ok pairs with the highest (worst) / lowest (best) GT outlier ratio, drawn into `folder`."""
     t = Dataset(root).manifests(["pair_key", "status", "outlier_ratio_gt"])
     t = t.filter(pc.and_(pc.equal(t["status"], "ok"), pc.is_valid(t["outlier_ratio_gt"])))
     if len(t) == 0:
         raise ShowError(f"{root}: no ok pair with GT outlier ratios (--worst / --best need ground truth)")
     t = t.sort_by([("outlier_ratio_gt", "descending" if worst else "ascending"), ("pair_key", "ascending")])
-    folder = Path(folder)
-    return [render(root, k, folder / f"{rank:02d}-{k}.png", **kw)
+    from dcorr.manifests.output import join
+
+    return [render(root, k, join(folder, f"{rank:02d}-{k}.png"), **kw)
             for rank, k in enumerate(t["pair_key"].to_pylist()[:n], start=1)]
 
 
-__all__ = ["render", "render_extremes", "list_keys", "truth", "ShowError"]
+__all__ = ["LINES", "render", "render_extremes", "list_keys", "truth", "ShowError"]

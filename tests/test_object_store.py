@@ -207,3 +207,75 @@ def test_the_card_is_byte_stable(mixed):
     text = before[0].decode()
     assert "license: cc-by-4.0" in text and "size_categories:" in text and "12 pairs" in text
     assert "sift-nn" in text and "dcorr 0" in text and "shards/s000-clip-u00000-000.tar" in text
+
+
+def test_rows_keep_their_keys_and_join_the_manifests(mixed, tmp_path):
+    """Regression: the declared features left out __key__ / __url__, so rows loaded through the card
+    could be joined to the manifests only through meta.json. The shards (through the card) and the
+    manifests (the parquet builder, as the card shows) load with the real `datasets` package and
+    join on the key."""
+    import datasets
+
+    rows = datasets.load_dataset(str(mixed), split="train", cache_dir=str(tmp_path / "a"))
+    man = datasets.load_dataset("parquet", data_files=str(mixed / "manifests" / "*.parquet"), split="train",
+                                cache_dir=str(tmp_path / "b"))
+    assert 'data_files="PATH/manifests/*.parquet"' in (mixed / "README.md").read_text()
+    assert len(rows) == 12 and all(r["__key__"] == r["meta.json"]["key"] for r in rows)
+    assert all(r["__url__"].endswith(".tar") for r in rows)
+    by_key = {r["pair_key"]: r for r in man}
+    from helpers import manifest
+
+    assert len(man) == len(manifest(mixed))  # every attempted pair, ok or not
+    for r in rows:
+        m = by_key[r["__key__"]]
+        assert m["status"] == "ok" and m["n_putative"] == len(r["corr.npy"])
+        assert m["shard"] == r["__url__"].rsplit("/", 1)[-1]
+
+
+def test_the_printed_upload_sends_exactly_the_public_files(mixed):
+    """`hf upload` as dcorr card prints it (huggingface-cli upload no longer exists): its include /
+    exclude patterns, applied by huggingface_hub's own filter, select the card, dataset.json, the
+    committed shards and the manifests — never .lock (a pid and host), temp files or moved-aside
+    manifests."""
+    import shlex
+
+    from huggingface_hub.utils import filter_repo_objects
+
+    out = dcorr("card", str(mixed), "--license", "cc-by-4.0").stdout
+    cmd = shlex.split(out.split("publish the public files only: ", 1)[1].strip())
+    assert cmd[:2] == ["hf", "upload"] and "--repo-type" in cmd
+    inc = [cmd[i + 1] for i, a in enumerate(cmd) if a == "--include"]
+    exc = [cmd[i + 1] for i, a in enumerate(cmd) if a == "--exclude"]
+    (mixed / "manifests" / ".broken-x.parquet").write_bytes(b"x")  # a moved-aside manifest: private
+    (mixed / ".tmp").mkdir(exist_ok=True)
+    (mixed / ".tmp" / "u.tar").write_bytes(b"x")
+    try:
+        files = sorted(str(p.relative_to(mixed)) for p in mixed.rglob("*") if p.is_file())
+        assert ".lock" in files
+        sent = sorted(filter_repo_objects(files, allow_patterns=inc, ignore_patterns=exc))
+    finally:
+        (mixed / "manifests" / ".broken-x.parquet").unlink()
+        (mixed / ".tmp" / "u.tar").unlink()
+    public = sorted(["README.md", "card.png", "dataset.json"]
+                    + [f"shards/{p.name}" for p in (mixed / "shards").glob("*.tar")]
+                    + [f"manifests/{p.name}" for p in (mixed / "manifests").glob("*.parquet")])
+    assert sent == public
+    assert "huggingface-cli" not in (mixed / "README.md").read_text()
+
+
+def test_card_never_replaces_a_readme_it_did_not_write(mixed, tmp_path):
+    import shutil
+
+    ds = tmp_path / "ds"
+    shutil.copytree(mixed, ds)
+    (ds / "README.md").write_text("# my notes about this data\n")
+    p = dcorr("card", str(ds), check=False)
+    assert p.returncode == 2 and "not written by dcorr card" in p.stderr and p.stderr.count("\n") == 1
+    assert (ds / "README.md").read_text() == "# my notes about this data\n"  # kept, byte for byte
+    (ds / "README.md").unlink()
+    (ds / "card.png").write_bytes(b"\x89PNG my own plot")
+    p = dcorr("card", str(ds), check=False)
+    assert p.returncode == 2 and "card.png" in p.stderr and (ds / "card.png").read_bytes() == b"\x89PNG my own plot"
+    (ds / "card.png").unlink()
+    dcorr("card", str(ds))  # dcorr's own card is made again freely
+    dcorr("card", str(ds))

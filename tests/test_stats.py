@@ -116,9 +116,17 @@ def test_show_draws_every_putative_by_truth(small_ds, tmp_path):
     assert img.shape == (240 + 44, 640, 3)
     red, green = _dominant(img)
     assert red > green  # most putatives are false, and the picture says so
-    dcorr("show", str(small_ds), row["pair_key"], "--out", str(tmp_path / "kept.png"), "--kept-only")
+    p = dcorr("show", str(small_ds), row["pair_key"], "--out", str(tmp_path / "kept.png"), "--lines", "kept",
+              "--max-lines", "100000")
     red_k, green_k = _dominant(cv2.imread(str(tmp_path / "kept.png")))
-    assert green_k > red_k  # the kept set is mostly true (the old view, still there with --kept-only)
+    assert green_k > red_k and f"drawn {int(s['kept'].sum())}" in p.stdout  # the kept set only, mostly true
+    p = dcorr("show", str(small_ds), row["pair_key"], "--out", str(tmp_path / "gt.png"), "--lines", "gt",
+              "--max-lines", "100000")
+    assert f"drawn {true}" in p.stdout  # the GT-true set only
+    red_g, green_g = _dominant(cv2.imread(str(tmp_path / "gt.png")))
+    assert red_g < 0.7 * red and green_g > 0  # no red lines: what red is left is the images themselves
+    p = dcorr("show", str(small_ds), row["pair_key"], "--out", str(tmp_path / "few.png"), "--max-lines", "50")
+    assert "drawn 50" in p.stdout  # subsampled, each colour in proportion
 
 
 def test_show_lists_sorts_and_draws_extremes(small_ds, tmp_path):
@@ -131,7 +139,7 @@ def test_show_lists_sorts_and_draws_extremes(small_ds, tmp_path):
     want = [f"0{k + 1}-{rows[k]['pair_key']}.png" for k in (0, 1)]
     assert sorted(p.name for p in (tmp_path / "worst").iterdir()) == want
     bad = dcorr("show", str(small_ds), rows[0]["pair_key"], "--out", str(tmp_path / "x.notanimage"), check=False)
-    assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "cannot write that image type" in bad.stderr
+    assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "give a .png or .jpg" in bad.stderr
 
 
 def test_show_falls_back_to_blank_canvases(plane_video, tmp_path):
