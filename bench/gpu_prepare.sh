@@ -6,11 +6,22 @@
 # DIR/torch/hub/checkpoints: the XFeat + LighterGlue weights (dcorr weights install's files). ≤ 64 MiB.
 set -euo pipefail
 DIR=${1:-.gpu}; PYVER=${2:-3.12}; PY=${PY:-.venv/bin/python}
-rm -rf "$DIR"; mkdir -p "$DIR/wheels" "$DIR/torch/hub/checkpoints"
+MARK=.dcorr-gpu-prepare  # in DIR: this script made it, so a later run may replace it
+case "$DIR" in ""|/|.|..|~|"$HOME") echo "refusing DIR=$DIR"; exit 2;; esac
+if [ -e "$DIR" ]; then
+  if [ -L "$DIR" ] || [ ! -f "$DIR/$MARK" ]; then
+    echo "$DIR exists and was not made by gpu_prepare.sh (no $MARK): give a new folder"; exit 2
+  fi
+  rm -rf "$DIR"
+fi
+mkdir -p "$DIR/wheels" "$DIR/torch/hub/checkpoints"; touch "$DIR/$MARK"
+BUILD=$(mktemp -d); trap 'rm -rf "$BUILD"' EXIT  # the wheel's build tree, outside the checkout
 $PY -m pip download -q --no-deps --only-binary=:all: --python-version "$PYVER" --implementation cp \
   --platform manylinux_2_28_x86_64 --platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64 \
   -d "$DIR/wheels" kornia==0.9.2 kornia_rs==0.2.0 webdataset==1.0.2 braceexpand==0.1.7
-$PY -m pip wheel -q --no-deps --no-build-isolation -w "$DIR/wheels" .
+# pip wheel . builds in ./build (setuptools): build from a copy of the sources, so the checkout stays clean
+cp -r pyproject.toml README.md datagen manifests model pipelines "$BUILD/"
+$PY -m pip wheel -q --no-deps --no-build-isolation -w "$DIR/wheels" "$BUILD"
 HUB=$($PY -c 'import torch; print(torch.hub.get_dir())')/checkpoints
 [ -f "$HUB/xfeat.pt" ] || .venv/bin/dcorr weights install
 cp "$HUB/xfeat.pt" "$HUB/xfeat-lighterglue.pt" "$DIR/torch/hub/checkpoints/"

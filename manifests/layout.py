@@ -24,6 +24,7 @@ from __future__ import annotations
 import fcntl
 import hashlib
 import json
+import math
 import os
 import re
 import socket
@@ -59,10 +60,10 @@ PUBLIC = (CARD, CARD_PLOT, DATASET_JSON, f"{SHARDS}/*.tar", f"{MANIFESTS}/*.parq
 PRIVATE = (".*", "*/.*")  # hidden names anywhere: locks, temp files, `.broken-*` manifests
 CARD_MARK = "<!-- written by dcorr card: dcorr replaces this file when the card is made again -->"
 
-KEY_RE = re.compile(r"^[A-Za-z0-9_-]+$")
-SHARD_RE = re.compile(r"^(?P<unit>[A-Za-z0-9_-]+)-(?P<part>\d{3})\.tar$")
-UNIT_RE = re.compile(r"^(?P<source>[A-Za-z0-9_-]+)-u(?P<chunk>\d{5})$")
-COMPACT_RE = re.compile(r"^compact-\d{5}\.parquet$")
+KEY_RE = re.compile(r"^[A-Za-z0-9_-]+\Z")  # \Z: "$" also matches before a trailing newline
+SHARD_RE = re.compile(r"^(?P<unit>[A-Za-z0-9_-]+)-(?P<part>\d{3})\.tar\Z")
+UNIT_RE = re.compile(r"^(?P<source>[A-Za-z0-9_-]+)-u(?P<chunk>\d{5})\Z")
+COMPACT_RE = re.compile(r"^compact-\d{5}\.parquet\Z")
 LEASE_TTL = 120.0  # s: an object-store lease older than this (not refreshed) is stale
 LEASE_REFRESH = 20.0
 
@@ -293,9 +294,10 @@ def _holder() -> dict:
 def hold(root, new: bool = False):
     """Exclusive build lock. Local: fcntl on DIR/.lock (released by the kernel when the holder dies,
     so a killed build never leaves a stale lock), opened without following a symlink. Object store:
-    a lease object (pid, host, start, heartbeat refreshed every 20 s); a fresh lease refuses a
-    second build, one not refreshed for 2 min is stale. Weaker than fcntl: two builds starting in
-    the same instant can both see no lease (stores have no atomic create-if-absent here).
+    a lease object (pid, host, start, heartbeat refreshed every 20 s), created with the store's
+    conditional write (S3 If-None-Match) so two builds starting in the same instant cannot both take
+    it; a fresh lease refuses a second build, one not refreshed for 2 min (or malformed) is stale and
+    is replaced only if unchanged since it was read (If-Match).
     Only a dcorr dataset is locked (a foreign folder is never written), or a new build's `--out`."""
     lay = Layout(root)
     if not new and not lay.is_dataset():  # new: a build's --out, already checked empty or dcorr's (out_dir)
@@ -355,27 +357,62 @@ def _dead_here(held: dict) -> bool:
     return False
 
 
+def _lease_doc(raw: bytes) -> dict | None:
+    """A lease object as dcorr writes it, or None (malformed: not JSON, a list, a string heartbeat,
+    a heartbeat far in the future — any of these would otherwise lock the prefix for good)."""
+    try:
+        held = json.loads(raw)
+    except ValueError:
+        return None
+    if not isinstance(held, dict):
+        return None
+    hb = held.get("heartbeat")
+    if isinstance(hb, bool) or not isinstance(hb, (int, float)) or not math.isfinite(hb):
+        return None
+    return held if hb <= time.time() + LEASE_TTL else None
+
+
+def _busy(lay: Layout, held: dict) -> None:
+    age = time.time() - float(held["heartbeat"])
+    raise DatasetError(f"{lay.url} is leased by a running build (pid {held.get('pid')} on {held.get('host')} since "
+                       f"{held.get('since')}, refreshed {age:.0f} s ago); wait for it, or for the lease to go stale "
+                       f"({LEASE_TTL:.0f} s), or use another --out")
+
+
+def _acquire(lay: Layout, me: dict) -> str | None:
+    """Take the lease: create it only if absent (the store's conditional write), or replace a stale or
+    malformed one only if it is still that version (If-Match). Returns the lease's ETag."""
+    st, data = lay.store, json.dumps(me).encode()
+    if st.create_bytes(LOCK, data):
+        return st.etag(LOCK)
+    etag = st.etag(LOCK)
+    try:
+        held = _lease_doc(st.read_bytes(LOCK, 4096))
+    except (DatasetError, FileNotFoundError):
+        held = None
+    if held is not None and time.time() - float(held["heartbeat"]) < LEASE_TTL and not _dead_here(held):
+        _busy(lay, held)
+    if not st.replace_if(LOCK, data, etag):  # another build took the stale lease in between
+        raise DatasetError(f"{lay.url}: another build took the lease at the same moment; wait for it or use another "
+                           "--out")
+    return st.etag(LOCK)
+
+
 @contextmanager
 def _lease(lay: Layout):
-    st = lay.store
-    if st.isfile(LOCK):
-        try:
-            held = json.loads(st.read_bytes(LOCK, 4096))
-        except ValueError:
-            held = {}
-        age = time.time() - float(held.get("heartbeat") or 0)
-        if age < LEASE_TTL and not _dead_here(held):
-            raise DatasetError(f"{lay.url} is leased by a running build (pid {held.get('pid')} on {held.get('host')} "
-                               f"since {held.get('since')}, refreshed {age:.0f} s ago); wait for it, or for the "
-                               f"lease to go stale ({LEASE_TTL:.0f} s), or use another --out")
-    me = _holder()
-    st.write_bytes(LOCK, json.dumps(me).encode())
+    st, me = lay.store, _holder()
+    state = {"etag": _acquire(lay, me), "lost": False}
     stop = threading.Event()
 
     def refresh():
         while not stop.wait(LEASE_REFRESH):
             try:
-                st.write_bytes(LOCK, json.dumps({**me, "heartbeat": time.time()}).encode())
+                data = json.dumps({**me, "heartbeat": time.time()}).encode()
+                if st.replace_if(LOCK, data, state["etag"]):
+                    state["etag"] = st.etag(LOCK)
+                else:
+                    state["lost"] = True  # taken over after a pause longer than the TTL: stop refreshing
+                    return
             except (DatasetError, OSError):  # the store is unreachable: the build itself will say so
                 pass
 
@@ -386,7 +423,8 @@ def _lease(lay: Layout):
     finally:
         stop.set()
         try:
-            st.remove(LOCK)
+            if not state["lost"] and st.etag(LOCK) == state["etag"]:  # never remove another build's lease
+                st.remove(LOCK)
         except (DatasetError, OSError):
             pass
 

@@ -144,6 +144,8 @@ class Dataset:
         """dataset.json ({} while a first build has not written it)."""
         where = self.store.path(DATASET_JSON)
         if not self.store.isfile(DATASET_JSON):
+            if self.store.exists(DATASET_JSON):  # a FIFO, a folder, a dangling link: not "not finished"
+                raise DatasetError(f"{where}: not a regular file (a FIFO, a folder or a link): not written by dcorr")
             return {}
         doc = parse_json(self.store.read_bytes(DATASET_JSON, 64 << 20), where)
         if not isinstance(doc, dict):
@@ -194,16 +196,27 @@ class Dataset:
         _, units, covered = self.listing()
         return covered | {n[:-len(".parquet")] for n in units}
 
-    def complete_units(self) -> set[str]:
-        """Committed units whose ok rows' shards are all on storage, listed after the manifests: a
-        unit that a writer of a dead build (a Ray worker outliving its driver) committed after a
-        resume removed its shard as uncommitted counts as not done, so the resume redoes it."""
+    def complete_units(self, expected: dict[str, set[str]] | None = None) -> set[str]:
+        """Units a resume may skip, decided by the manifest rows *and* the shards: committed, with a
+        row for every pair the plan gives the unit (`expected`: unit → pair keys; a valid but empty
+        or short manifest is not a finished unit), and every ok row's shard on storage, listed after
+        the manifests (a dead build's writer — a Ray worker outliving its driver — may commit a unit
+        after a resume removed its shard as uncommitted). No readable manifest: nothing is done."""
+        if not self.manifest_files():
+            return set()
         done = self.done_units()
-        t = self.manifests(["unit", "shard", "status"])
+        t = self.manifests(["unit", "pair_key", "shard", "status"])
         on_storage = set(self.layout.shard_files_on_storage())
-        gone = {u for u, sh, st in zip(t["unit"].to_pylist(), t["shard"].to_pylist(), t["status"].to_pylist(),
-                                       strict=True) if st == "ok" and sh not in on_storage}
-        return done - gone
+        keys: dict[str, set[str]] = {}
+        gone = set()
+        for u, k, sh, st in zip(*(t[c].to_pylist() for c in ("unit", "pair_key", "shard", "status")), strict=True):
+            keys.setdefault(u, set()).add(k)
+            if st == "ok" and sh not in on_storage:
+                gone.add(u)
+        done = {u for u in done - gone if keys.get(u)}  # a committed unit has a row for each of its pairs
+        if expected is not None:
+            done = {u for u in done if u not in expected or expected[u] <= keys[u]}
+        return done
 
     def uncompacted(self) -> int:
         return len(self.listing()[1])

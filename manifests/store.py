@@ -12,6 +12,7 @@ from dataset.json or the manifests.
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import shutil
@@ -153,9 +154,58 @@ class Store:
             return
         target = self.path(rel)
         tmp = os.path.join(os.path.dirname(target), f".{os.path.basename(target)}.tmp")
-        with create_new(tmp) as f:
-            f.write(data)
-        os.replace(tmp, target)
+        try:
+            with create_new(tmp) as f:
+                f.write(data)
+            os.replace(tmp, target)
+        except OSError as e:  # a full disk, a read-only folder: one line, no temp file left, the old file kept
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+            raise StoreError(f"{target}: cannot write ({e.strerror or e}); nothing was changed") from None
+
+    def create_bytes(self, rel: str, data: bytes) -> bool:
+        """Write `rel` only if it does not exist: True if written, False if something is there. Atomic
+        where the store has a conditional write (S3 If-None-Match through s3fs mode="create"; local
+        O_EXCL); a filesystem without one falls back to look-then-write."""
+        if not self.remote:
+            try:
+                fd = os.open(self.path(rel), os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0), 0o644)
+            except FileExistsError:
+                return False
+            with os.fdopen(fd, "wb") as f:
+                f.write(data)
+            return True
+        try:
+            self._write(self.fs.pipe_file, self._key(rel), data, mode="create")
+        except FileExistsError:
+            return False
+        except TypeError:  # an fsspec filesystem without conditional writes
+            if self.exists(rel):
+                return False
+            self.write_bytes(rel, data)
+        return True
+
+    def etag(self, rel: str) -> str | None:
+        """The object's ETag (object stores); None where there is none."""
+        if not self.remote:
+            return None
+        try:
+            return self._remote(self.fs.info, rel).get("ETag")
+        except FileNotFoundError:
+            return None
+
+    def replace_if(self, rel: str, data: bytes, etag: str | None) -> bool:
+        """Overwrite `rel` only if it is still the version `etag` names (S3 If-Match): False when it
+        changed in between (another writer won). Without an ETag: False."""
+        if not self.remote or etag is None:
+            return False
+        try:
+            self._call(self.fs.pipe_file, self._key(rel), data, IfMatch=etag)
+        except (StoreError, OSError) as e:
+            if "condition" in str(e).lower():  # 412 PreconditionFailed
+                return False
+            raise
+        return True
 
     def put(self, local_file: str, rel: str) -> None:
         """Move (local) or upload (remote) a finished file to `rel`."""
@@ -193,17 +243,17 @@ class Store:
         """fn(key of rel, *args): an fsspec call; network and permission failures become one line."""
         return self._call(fn, self._key(rel), *args, **kw)
 
-    def _write(self, fn, *args):
+    def _write(self, fn, *args, **kw):
         """A write: a missing bucket or prefix is the store's refusal, not a missing object."""
         try:
-            return self._call(fn, *args)
+            return self._call(fn, *args, **kw)
         except FileNotFoundError as e:
             raise StoreError(f"{self.url}: {_first(e)} (does the bucket exist?)") from None
 
     def _call(self, fn, *args, **kw):
         try:
             return fn(*args, **kw)
-        except FileNotFoundError:
+        except (FileNotFoundError, FileExistsError):
             raise
         except (OSError, PermissionError) as e:
             raise StoreError(f"{self.url}: {type(e).__name__}: {_first(e)}") from None
@@ -241,6 +291,26 @@ def open_regular(path: str):
         raise
 
 
+def read_regular(path, limit: int = 256 << 20) -> bytes:
+    """The bytes of a local regular file (never through a FIFO, socket or device: `open_regular`),
+    at most `limit`. The one opener importers read their inputs with, as builds do."""
+    with open_regular(str(path)) as f:
+        data = f.read(limit + 1)
+    if len(data) > limit:
+        raise DatasetError(f"{path}: larger than {limit} bytes")
+    return data
+
+
+def read_text(path, limit: int = 256 << 20) -> str:
+    return read_regular(path, limit).decode("utf-8", errors="replace")
+
+
+def check_regular(path) -> None:
+    """For libraries that open a path themselves (h5py, pycolmap): refuse a FIFO or device first."""
+    with open_regular(str(path)):
+        pass
+
+
 def create_new(path: str):
     """A binary file object for a new file at `path`, never through a symlink: an entry already at
     `path` (a stale temp file, a planted link) is unlinked, then the file is created exclusively."""
@@ -272,5 +342,5 @@ def local_root(root) -> Path | None:
     return None if is_url(str(root)) else Path(_local(root))
 
 
-__all__ = ["Store", "check_not_scheme_like", "create_new", "is_url", "local_root", "open_regular", "parse_json",
-           "scheme_like"]
+__all__ = ["Store", "check_not_scheme_like", "check_regular", "create_new", "is_url", "local_root", "open_regular",
+           "parse_json", "read_regular", "read_text", "scheme_like"]

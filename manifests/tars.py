@@ -73,20 +73,33 @@ class ShardSink:
         if self.tar is None:
             return
         tar, f, self.tar, self.file = self.tar, self.file, None, None
-        tar.close()
-        f.close()
+        try:
+            tar.close()
+            f.close()
+        except BaseException:  # a full disk at the end blocks: nothing may write again at exit
+            _drop(tar, f)
+            raise
         self.on_close(f.name)
 
     def discard(self) -> None:
         """After a failed write (disk full): drop the open tar without raising now or at exit."""
         tar, f, self.tar, self.file = self.tar, self.file, None, None
-        if tar is not None:
-            tar.closed = True  # tarfile's close would try (and fail) to write the end blocks again
-        if f is not None:
-            try:
-                f.close()
-            except OSError:
-                pass
+        _drop(tar, f)
+
+
+def _drop(tar, f) -> None:
+    """Mark a stream-mode tar and its internal _Stream closed (the _Stream's __del__ would otherwise
+    flush its buffer into the closed file at exit: 'ValueError: write to closed file'), close `f`."""
+    if tar is not None:
+        tar.closed = True
+        stream = getattr(tar, "fileobj", None)
+        if stream is not None and hasattr(stream, "closed"):
+            stream.closed = True
+    if f is not None:
+        try:
+            f.close()
+        except OSError:
+            pass
 
 
 class TarFormatError(ValueError):

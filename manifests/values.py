@@ -11,7 +11,8 @@ decoder (the loader counts them as refused samples, `verify` names key and membe
     gt_px      ≥ 0, NaN (unlabelled) or +inf
     meta       frame sizes integers in [1, MAX_SIDE]; K (when given) finite numbers, fx, fy > 0,
                invertible; distortion finite; gt.R a rotation (RRᵀ = I, det 1 within 1e-3); gt.t
-               three finite numbers; gt.H a finite invertible 3×3
+               three finite numbers, with ‖t‖ > 1e-5 wherever gt_err (epipolar distances) is given;
+               gt.H a finite invertible 3×3
 """
 from __future__ import annotations
 
@@ -22,6 +23,7 @@ import numpy as np
 from .errors import SampleError
 
 LIMIT_SIDES = 4.0
+MIN_BASELINE = 1e-5  # ‖t‖ at or below it: no epipolar geometry (the field drops such pairs)
 MAX_SIDE = 1 << 17
 
 
@@ -98,6 +100,10 @@ def check_arrays(key: str, arrays: dict, meta: dict) -> None:
             bad = ~np.isfinite(e) | (e < 0)
             if bad.any():
                 _fail(key, "gt_err", e, bad, "not a finite distance ≥ 0")
+            t = (meta.get("gt") or {}).get("t")
+            if t is None or float(np.linalg.norm(np.asarray(t, np.float64))) <= MIN_BASELINE:
+                raise SampleError(f"{key}: gt_err.npy (epipolar distances) with gt.t {t!r}: no baseline, no epipolar "
+                                  "geometry (E = [t]×R = 0)")
         for name in ("gt_reproj", "gt_px"):
             if name in arrays:
                 e = arrays[name]

@@ -87,6 +87,17 @@ def _digest(want: dict[str, dict]) -> str | None:
     return next(iter(got)) if len(got) == 1 else None
 
 
+def _digest_problem(name: str, want: dict[str, dict], schema: int) -> str | None:
+    """A shard's rows must agree on one sha256, and (schema ≥ 3) record one: a null must not turn the
+    check off."""
+    got = {r.get("shard_sha256") for r in want.values()}
+    if len(got) > 1:
+        return f"shard {name}: its manifest rows record {len(got)} different sha256 values"
+    if got == {None} and schema >= 3:
+        return f"shard {name}: no sha256 recorded in its manifest rows (schema {schema} records one for every shard)"
+    return None
+
+
 def _check_shard(ds: Dataset, name: str, want: dict[str, dict], quick: bool, rep: Report) -> None:
     url, keys = ds.layout.shard_url(name), []
     try:
@@ -106,6 +117,10 @@ def _check_shard(ds: Dataset, name: str, want: dict[str, dict], quick: bool, rep
         rep.problems.append(f"shard {name} unreadable: {e}")
         return
     rep.samples += len(keys)
+    schema = ds.doc.get("schema_version") if isinstance(ds.doc.get("schema_version"), int) else 3
+    why = None if quick else _digest_problem(name, want, schema)
+    if why:
+        rep.problems.append(why)
     recorded = _digest(want)
     if not quick and recorded and digest != recorded:
         rep.problems.append(f"shard {name}: sha256 {digest[:12]}… is not the {recorded[:12]}… its manifest records "

@@ -57,6 +57,11 @@ def load_checkpoint(path: str | Path) -> dict:
         raise CheckpointError(f"refusing to load {path}: not a plain tensor checkpoint ({first})") from None
     if not isinstance(ck, dict) or "model" not in ck or not isinstance(ck["model"], dict):
         raise CheckpointError(f"{path}: not a dcorr checkpoint (no 'model' entry)")
+    bad = next((k for k, v in ck["model"].items() if not isinstance(v, torch.Tensor)
+                or (v.is_floating_point() and not bool(torch.isfinite(v).all()))), None)
+    if bad is not None:  # dcorr never saves such a state (saves check first): a foreign or damaged file
+        what = "not a tensor" if not isinstance(ck["model"][bad], torch.Tensor) else "non-finite values"
+        raise CheckpointError(f"{path}: weight {bad!r} holds {what}: refusing to load it")
     return ck
 
 
@@ -98,7 +103,11 @@ def init_pruner(model: Pruner, ck: dict, path: str, partial: bool) -> str:
     from .pruner import load_encoder_weights
 
     if ck.get("kind") == "finetune":
-        model.load_state_dict(ck["model"])
+        try:
+            model.load_state_dict(ck["model"])
+        except (RuntimeError, KeyError) as e:
+            first = str(e).strip().splitlines()[0][:200]
+            raise CheckpointError(f"--init {path}: the weights do not fit this pruner ({first})") from None
         return f"--init {path}: all {len(ck['model'])} pruner tensors loaded"
     report = load_encoder_weights(model, ck["model"])
     lines = []

@@ -21,10 +21,10 @@ ENDPOINTS = ("ap", "f1", "f1_logit", "auc5", "auc10", "auc20", "auc5_ransac", "a
              "map5", "map10", "map20", "map5_ransac", "map10_ransac", "map20_ransac")
 PRE, FT, EV = ("pretrain",), ("finetune",), ("eval",)
 ARCH = ("encoder", "channels", "interaction")  # what a pre-trained encoder fixes for the pruner built on it
-MIX_RE = re.compile(r"^gt@(?P<r>0(\.\d+)?|1(\.0+)?)$")
+MIX_RE = re.compile(r"^gt@(?P<r>0(\.\d+)?|1(\.0+)?)\Z")
 
 ENCODER = {"flag": "encoder", "choices": ENCODER_NAMES, "help": " | ".join(ENCODER_NAMES)}
-CHANNELS = {"flag": "channels", "min": 4, "help": "C: feature channels (paper 128)"}
+CHANNELS = {"flag": "channels", "min": 4, "multiple": 4, "help": "C: feature channels, a multiple of 4 (paper 128)"}
 INTERACTION = {"flag": "interaction", "choices": INTERACTIONS,
                "help": "CorrFormer: shared (Eq. 9) | cross (the paper's row (d))"}
 
@@ -182,7 +182,8 @@ class PoseConf:
 class EvalConf:
     checkpoint: str
     shards: tuple[str, ...]
-    num_corr: int | None = field(default=None, metadata={"flag": "num-corr", "min": 0, "cmds": EV, "help":
+    num_corr: int | None = field(default=None, metadata={"flag": "num-corr", "min": 0, "min_nonzero": 8, "cmds": EV,
+                                                         "help":
                                  "N per pair (default: the checkpoint's training N; 0: every stored putative)"})
     seed: int = field(default=0, metadata={"flag": "seed", "min": 0, "cmds": EV, "help":
                       "which N of a pair's putatives (a seeded draw per pair key, the training rule)"})

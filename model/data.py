@@ -59,15 +59,43 @@ def expand_shards(patterns) -> list[str]:
         elif "{" in p or (":" in p.split("/")[0] and not os.path.exists(p)):
             urls += list(wds.shardlists.expand_urls(p))
         elif os.path.isdir(p):
-            urls += sorted(glob.glob(os.path.join(p, "*.tar")))
+            urls += _committed(sorted(glob.glob(os.path.join(p, "*.tar"))))
         else:
             hits = sorted(glob.glob(p))
             if not hits:
                 raise DcorrError(f"no shards match {p!r}")
-            urls += hits
+            urls += _committed(hits)
     if not urls:
         raise DcorrError(f"no shards in {list(patterns)}")
+    _check_backends(urls)
     return urls
+
+
+def _check_backends(urls: list[str]) -> None:
+    """An object-store URL needs its fsspec backend: say which extra to install now, not after a
+    pass of 'unreadable shards'."""
+    from dcorr.manifests.store import Store, is_url
+
+    for scheme in sorted({u.split("://", 1)[0] for u in urls if is_url(u)}):
+        u = next(u for u in urls if u.startswith(f"{scheme}://"))
+        _ = Store(u.rsplit("/", 1)[0]).fs  # imports and configures the backend, or one line with the extra
+
+
+def _committed(paths: list[str]) -> list[str]:
+    """Tars given by folder or glob that lie in a dcorr dataset's shards/: only those its manifests
+    commit (a unit being written, or a crash's leftover, is never read); others as given."""
+    out, datasets = [], {}
+    for p in paths:
+        root = dataset_of_shard(p)
+        if root is None:
+            out.append(p)
+            continue
+        key = str(root)
+        if key not in datasets:
+            datasets[key] = {os.path.basename(u) for u in Dataset(key).shards()}
+        if os.path.basename(p) in datasets[key]:
+            out.append(p)
+    return out
 
 
 class SkipCounter:
@@ -154,7 +182,7 @@ class Reader:
     def __init__(self, conf: LoaderConf, transform: Transform, handler: SkipCounter, n_urls: int, keys=None):
         self.conf, self.transform, self.handler, self.n_urls, self.keys = conf, transform, handler, n_urls, keys
         self.opened: set[str] = set()
-        self.refused: dict[str, int] = {}
+        self.refused: dict[str, set[str]] = {}  # reason → the distinct samples (a resampled run reads them again)
         self.read = self.usable = 0
 
     def _raw(self, urls):
@@ -179,7 +207,7 @@ class Reader:
                 out = self.transform(decode_sample(raw))
             except SampleError as e:
                 reason = str(e).split(": ", 1)[-1]
-                self.refused[reason] = self.refused.get(reason, 0) + 1
+                self.refused.setdefault(reason, set()).add(f"{raw.get('__url__')}#{raw['__key__']}")
                 out = None
             if out is not None:
                 self.usable += 1
@@ -190,8 +218,9 @@ class Reader:
             raise LoaderStarved(self.why())
 
     def counts(self) -> dict:
-        """Running counts: samples read / usable / refused by reason, skipped by reason, bad shards."""
-        return {"read": self.read, "usable": self.usable, "refused": dict(self.refused),
+        """Running counts: reads / usable reads, the distinct samples refused by reason, skipped reads by
+        reason, bad shards."""
+        return {"read": self.read, "usable": self.usable, "refused": {r: sorted(k) for r, k in self.refused.items()},
                 "skipped": dict(self.transform.skips), "unreadable_shards": len(self.handler.skipped)}
 
     def why(self) -> str:
@@ -209,7 +238,7 @@ class Reader:
                 parts.append(f"{sk[k]} of {n} samples have < --min-kept {self.conf.min_kept} {what}")
         if self.refused:
             first = next(iter(self.refused))
-            parts.append(f"{sum(self.refused.values())} samples refused ({first})")
+            parts.append(f"{sum(len(k) for k in self.refused.values())} distinct samples refused ({first})")
         return "; ".join(parts) or f"{n} samples read, none usable"
 
 
@@ -335,7 +364,9 @@ def merge_counts(by_worker: dict[int, dict]) -> dict:
     for c in by_worker.values():
         for k in ("read", "usable", "unreadable_shards"):
             out[k] += c[k]
-        for k in ("refused", "skipped"):
-            for reason, n in c[k].items():
-                out[k][reason] = out[k].get(reason, 0) + n
+        for reason, n in c["skipped"].items():
+            out["skipped"][reason] = out["skipped"].get(reason, 0) + n
+        for reason, keys in c["refused"].items():  # distinct samples: a worker pool reads disjoint shards per epoch,
+            out["refused"].setdefault(reason, set()).update(keys)  # resampling reads one sample many times
+    out["refused"] = {r: sorted(k) for r, k in out["refused"].items()}
     return out

@@ -100,7 +100,7 @@ def evaluate_model(model: Pruner, lconf: LoaderConf, device: torch.device, pconf
             "pairs": sorted(pairs, key=lambda p: p["key"]), "num_corr": lconf.num_corr, "seed": lconf.seed,
             "pose": asdict(pconf),
             "skipped": dict(reader.transform.skips) if reader else {},
-            "refused": dict(reader.refused) if reader else {},
+            "refused": {r: len(k) for r, k in reader.refused.items()} if reader else {},
             "unreadable": len(pipe.handler.skipped)}
 
 
@@ -108,7 +108,7 @@ def evaluate(conf: EvalConf) -> dict:
     ov = check(training_roots(conf.checkpoint), conf.shards)
     if ov.shared_frames and not conf.allow_overlap:
         raise DcorrError(f"refusing to evaluate: {ov.problem()}; use held-out data (or --allow-overlap)")
-    n = trained_n(conf.checkpoint) if conf.num_corr is None else conf.num_corr
+    n = trained_n(conf.checkpoint) if conf.num_corr is None else _capped(conf.num_corr, conf.shards)
     dev = pick_device(conf.device)
     model = load_pruner(conf.checkpoint, dev)
     lconf = LoaderConf(shards=tuple(conf.shards), mode="eval", strict=conf.strict, subset=conf.subset, num_corr=n,
@@ -120,6 +120,24 @@ def evaluate(conf: EvalConf) -> dict:
     for r in (rep["overall"], *rep["per_source"].values()):
         r["num_corr"] = n
     return rep
+
+
+def _capped(n: int, shards) -> int:
+    """A --num-corr above every stored putative set would only pad every pair with random points (and
+    a huge one never finishes): capped at the largest set the evaluation datasets hold."""
+    from dcorr.manifests.reader import Dataset
+
+    if n == 0 or not all(is_dataset(s) for s in shards):
+        return n
+    most = max((v or 0 for s in shards for v in Dataset(s).manifests(["n_putative"])["n_putative"].to_pylist()),
+               default=0)
+    if most and n > most:
+        import sys
+
+        print(f"note: --num-corr {n} is more than the {most} putatives of the largest pair: using {most}",
+              file=sys.stderr)
+        return most
+    return n
 
 
 def _overlap_note(ov: Overlap) -> str | None:

@@ -8,7 +8,7 @@ import re
 
 from dcorr.manifests.errors import DcorrError
 
-_NAME = re.compile(r"^(auto|cpu|cuda(:\d+)?)$")
+_NAME = re.compile(r"^(auto|cpu|cuda(:\d+)?)\Z")
 
 
 def check_device(name: str) -> None:

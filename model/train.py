@@ -299,6 +299,10 @@ def train(conf: TrainConf, quiet: bool = False) -> Path:
     """Run (or resume) a training job; returns the path of the last checkpoint."""
     out = Path(conf.out)
     run_dir.check_out(out, conf.loader.shards)
+    if not conf.loader.subset:
+        from .data import expand_shards
+
+        expand_shards(conf.loader.shards)  # missing shards, an object store without its extra: before RUN exists
     try:
         out.mkdir(parents=True, exist_ok=True)
         if int(os.environ.get("RANK", "0")) != 0:  # under torchrun rank 0 holds the run folder for all
@@ -346,9 +350,9 @@ def _report_counts(run: _Run, quiet: bool) -> None:
     c = merge_counts(run.counts)
     if run.rank or quiet or not (c["refused"] or c["unreadable_shards"]):
         return
-    refused = sum(c["refused"].values())
+    refused = sum(len(k) for k in c["refused"].values())
     first = next(iter(c["refused"]), "")
-    print(f"loader: {c['usable']} of {c['read']} samples used; {refused} refused"
+    print(f"loader: {c['usable']} of {c['read']} reads used; {refused} distinct samples refused"
           + (f" (e.g. {first})" if first else "") + f"; {c['unreadable_shards']} unreadable shard(s)")
 
 

@@ -167,8 +167,10 @@ def _cell(out: Path, setting: str, seed: int, conf: AblateConf, data: dict, cloc
     pre_row, init = _pretrain_cell(out, setting, seed, conf, data, lambda phase: clock.say(k, name, phase), quiet)
     row.update(pre_row)
     clock.say(k, name, "finetune")
+    from .presets import values
+
     extra = {"init": init}
-    if conf.train.get("finetune", {}).get("eval_every"):
+    if values("finetune", conf.preset, conf.train.get("finetune", {})).get("eval_every"):  # the preset's or given
         extra["eval_shards"] = [str(data["eval"])]
     ft = out / "runs" / f"ft-{_slug(setting)}-s{seed}"
     _train("finetune", ft, data["finetune"], conf, seed, quiet, **extra)

@@ -21,7 +21,7 @@ from dcorr.datagen.pairs import by_second, cap, chunk_pairs, select_pairs
 from dcorr.datagen.sources import SourceSpec, discover, probe, source_id
 from dcorr.datagen.worker import Unit, record_source_failure
 from dcorr.manifests.errors import DcorrError, Interrupted
-from dcorr.manifests.layout import DATASET_JSON, Layout, hold, unit_name, write_json
+from dcorr.manifests.layout import DATASET_JSON, Layout, hold, pair_key, source_row_key, unit_name, write_json
 from dcorr.manifests.reader import Dataset, summary_doc
 from dcorr.model.runtime import check_device, pick_device
 
@@ -195,11 +195,15 @@ def _check_remote(out: str, parts, ex: ExecConf) -> None:
 
 
 def _tasks(parts, part_specs, out: str, quiet: bool) -> tuple[list, dict]:
-    done = Dataset(out).complete_units() if Layout(out).has_manifests() else set()
-    tasks, weights, first = [], {}, 0
+    planned, first = [], 0
     for part, specs in zip(parts, part_specs, strict=False):
-        units, failed = plan(part, out, first, quiet, specs)
+        planned.append((part, *plan(part, out, first, quiet, specs)))
         first += len(specs)
+    expected = {u.name: {pair_key(u.source_id, i, j) for i, j in u.pairs} for _, units, _ in planned for u in units}
+    expected |= {u.name: {source_row_key(u.source_id)} for _, _, failed in planned for u, _, _ in failed}
+    done = Dataset(out).complete_units(expected) if Layout(out).has_manifests() else set()
+    tasks, weights = [], {}
+    for part, units, failed in planned:
         for unit, status, error in failed:
             if unit.name not in done:
                 record_source_failure(out, unit, part.unit, status, error)

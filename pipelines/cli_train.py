@@ -21,7 +21,7 @@ SHARDS = P("shard_args", P.KEYWORD_ONLY, annotation=Annotated[list[str], typer.O
     "--shards", help="dataset folders or URLs (s3://…), shard paths, globs, or pipe: (typed here only; never read "
     "from files) (repeatable)")])
 PRESET = P("preset", P.KEYWORD_ONLY, default="default", annotation=Annotated[str, typer.Option(
-    help="default | tiny (2 CPU cores, minutes) | paper (§4 of the paper)")])
+    help="default | tiny (2 CPU cores, minutes) | cpu (CorrMAE learns on 2 cores) | paper (§4 of the paper)")])
 QUIET = P("quiet", P.KEYWORD_ONLY, default=False, annotation=Annotated[bool, typer.Option(help="no progress bar")])
 SELECT = P("select", P.KEYWORD_ONLY, default=None, annotation=Annotated[Optional[str], typer.Option(
     "--select", help="subset over the manifests of --shards dataset folders, e.g. "

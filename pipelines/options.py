@@ -43,6 +43,10 @@ class Option:
     off: str | None = None  # bools: the negative flag's name (default no-FLAG)
     pattern: Any = None  # strings: a compiled regex accepted besides `choices`
     cmds: tuple[str, ...] | None = None  # the commands that take it (None: every command of its tree)
+    multiple: int | None = None  # ints: must be a multiple of this (what the model needs)
+
+    def help_why(self) -> str:
+        return " (the attention splits the channels over 4 heads)" if self.key == "channels" else ""
 
     @property
     def flag(self) -> str:
@@ -79,7 +83,7 @@ def collect(cls, path: tuple[str, ...] = (), cmd: str | None = None) -> list[Opt
             out.append(Option(md["flag"].replace("-", "_"), (*path, f.name), md.get("kind", kind), default, md["help"],
                               optional, md.get("min"), md.get("max"), md.get("min_nonzero"), md.get("choices"),
                               md.get("cli", True), md.get("spec", True), md.get("off"), md.get("pattern"),
-                              md.get("cmds")))
+                              md.get("cmds"), md.get("multiple")))
         elif dataclasses.is_dataclass(hints.get(f.name)):
             out += collect(hints[f.name], (*path, f.name), cmd)
     return out
@@ -96,13 +100,17 @@ def _number(opt: Option, v, where: str):
         raise OptionError(f"{where}{opt.key}: {v!r} is out of range ({' and '.join(x for x in (lo, hi) if x)})")
     if opt.min_nonzero is not None and v != 0 and v < opt.min_nonzero:
         raise OptionError(f"{where}{opt.key}: {v!r} is out of range (0 for off, or ≥ {opt.min_nonzero:g})")
+    if opt.multiple and v % opt.multiple:
+        raise OptionError(f"{where}{opt.key}: {v!r} is not a multiple of {opt.multiple}{opt.help_why()}")
     return float(v) if opt.kind == "float" else int(v)
 
 
 def _ints(opt: Option, v, where: str) -> tuple[int, ...]:
     if isinstance(v, str):
+        if any(not x.strip() for x in v.split(",")):
+            raise OptionError(f"{where}{opt.key}: an empty entry in {v!r} (comma-separated integers, e.g. 10,20,40)")
         try:
-            v = [int(x) for x in v.split(",") if x.strip()]
+            v = [int(x) for x in v.split(",")]
         except ValueError:
             raise OptionError(f"{where}{opt.key}: expected comma-separated integers, got {v!r}") from None
     if not isinstance(v, (list, tuple)) or not v:

@@ -77,10 +77,21 @@ def _unit(src: Dataset, dst: str, unit: str, rows: list[dict], fconf: FilterConf
               sorted(out, key=lambda r: r["pair_key"])])
 
 
+def _check_apart(src: str, dst: str) -> None:
+    """DST may not be SRC, nor inside it, nor hold it (local paths or object-store prefixes)."""
+    from dcorr.manifests.store import is_url
+
+    if is_url(src) or is_url(dst):
+        a, b = src.rstrip("/") + "/", dst.rstrip("/") + "/"
+        if a.startswith(b) or b.startswith(a):
+            raise BuildError(f"--out {dst} overlaps the source dataset {src}: re-filter into a separate prefix")
+
+
 def refilter(src: str, dst: str, fconf: FilterConf, runtime: Runtime | None = None, quiet: bool = False) -> dict:
     """Re-filter every committed unit of `src` into `dst`; returns dst's dataset.json summary."""
     runtime = runtime or Runtime()
-    ds = Dataset(src)
+    ds = Dataset(src)  # a bad source is refused here, before anything is written into DST
+    rows = ds.manifests().to_pylist()
     if fconf.name == "pruner":
         from dcorr.datagen.filters.pruner import check_checkpoint
 
@@ -88,7 +99,8 @@ def refilter(src: str, dst: str, fconf: FilterConf, runtime: Runtime | None = No
             raise BuildError("--filter pruner needs --checkpoint")
         check_checkpoint(fconf.checkpoint)
     config = {"refilter": {"source": str(src), "source_config": ds.doc.get("config"), "filter": asdict(fconf)}}
-    prepare_out(dst, [], False)
+    _check_apart(src, dst)
+    prepare_out(dst, [], False, given=(src,))
     lay = Layout(dst)
     with hold(dst, new=True):
         if lay.store.isfile(DATASET_JSON):
@@ -96,11 +108,11 @@ def refilter(src: str, dst: str, fconf: FilterConf, runtime: Runtime | None = No
             if old.get("config") != json.loads(json.dumps(config)):
                 raise BuildError(f"{dst} holds another re-filtering; use a new --out")
         seed = int(ds.doc.get("seed") or 0)
-        done = Dataset(dst).complete_units() if lay.has_manifests() else set()
-        rows = ds.manifests().to_pylist()
         units: dict[str, list[dict]] = {}
         for r in rows:
             units.setdefault(r["unit"], []).append(r)
+        expected = {u: {r["pair_key"] for r in rs} for u, rs in units.items()}
+        done = Dataset(dst).complete_units(expected) if lay.has_manifests() else set()
         lay.write_json(DATASET_JSON, summary_doc(dst, config, seed, ds.source_weights(), False))
         for unit in sorted(set(units) - done):
             _unit(ds, dst, unit, units[unit], fconf, seed, runtime)

@@ -84,12 +84,27 @@ def _independent_reprojection(corr, K, T0, T1, depth0_mm) -> np.ndarray:
     return np.linalg.norm(q - corr[:, 2:], axis=1)
 
 
+def test_arkit_matches_as_the_reference_loader_and_counts_what_it_drops(tmp_path):
+    """ARKitScenes' loader: a frame's .pincam may be named 1 ms off (dcorr dropped such frames
+    silently); poses are matched on 3-decimal timestamps within 5 ms. A frame with no .pincam at all
+    is counted, by reason, in the result."""
+    root = tmp_path / "capture"
+    arkit_tree(root, "small@4", [0, 8, 16, 24], pose_dt=0.0049)
+    intr = root / "lowres_wide_intrinsics"
+    (intr / "41069021_1000.100.pincam").rename(intr / "41069021_1000.101.pincam")  # 1 ms later: still found
+    (intr / "41069021_1000.300.pincam").rename(intr / "41069021_1000.303.pincam")  # 3 ms: no intrinsics
+    rep = json.loads(dcorr("import", "arkit", str(root), "--out", str(tmp_path / "a.json")).stdout.split(": ", 1)[1])
+    assert rep["frames"] == 3 and rep["dropped"] == {"no .pincam within 1 ms": 1}
+    assert rep["with_pose"] == 3  # 4.9 ms off: within 5 ms at 3 decimals
+
+
 def test_arkit_import_poses_depth_and_labels_agree_with_an_independent_reprojection(tmp_path):
     root = tmp_path / "capture"
     truth = arkit_tree(root, "small@4", [0, 8, 16, 24])
     out = tmp_path / "ark.json"
     rep = json.loads(dcorr("import", "arkit", str(root), "--out", str(out)).stdout.split(": ", 1)[1])
-    assert rep == {"frames": 4, "with_pose": 4, "with_depth": 4, "traj": "lowres_wide.traj"}
+    assert rep == {"frames": 4, "with_pose": 4, "with_depth": 4, "traj": "lowres_wide.traj", "without_pose": 0,
+                   "dropped": {}}
     doc = json.loads(out.read_text())
     for n, f in enumerate(doc["frames"]):  # the .traj is world-to-camera, written unchanged
         np.testing.assert_allclose(np.array(f["T_cw"]), truth["poses"][n], atol=1e-9)

@@ -21,9 +21,14 @@ _OPENCV_DIST = {  # COLMAP camera model → (fx, fy, cx, cy, OpenCV distortion) 
 def read_model(model_dir: str | Path):
     import pycolmap
 
+    from dcorr.manifests.store import check_regular
+
     try:
+        for f in Path(model_dir).iterdir():  # pycolmap opens them itself: no FIFO may block it
+            if f.suffix in (".bin", ".txt"):
+                check_regular(f)
         rec = pycolmap.Reconstruction(str(model_dir))
-    except Exception as e:  # noqa: BLE001 - empty / corrupt model folder
+    except Exception as e:  # noqa: BLE001 - empty / corrupt model folder, a FIFO
         raise ImporterError(f"{model_dir}: not a readable COLMAP model ({e})") from e
     if rec.num_reg_images() < 2:
         raise ImporterError(f"{model_dir}: {rec.num_reg_images()} registered image(s), need at least 2")

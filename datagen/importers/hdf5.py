@@ -105,9 +105,13 @@ def hdf5_to_dataset(path: Path, out: Path, shard_maxcount: int = 1000, name: str
     stem = (name or Path(path).stem).replace(".", "_")
     sid = f"h5-{stem}"
     unit = Unit(unit_name(sid, 0), SourceSpec("hdf5", str(path)), sid, "", ())
+    from dcorr.manifests.errors import DcorrError
+    from dcorr.manifests.store import check_regular
+
     try:
+        check_regular(path)  # h5py would block on a FIFO
         h5 = h5py.File(path, "r")
-    except OSError as e:
+    except (OSError, DcorrError) as e:
         raise ImporterError(f"{path}: not a readable HDF5 file ({e})") from None
     with h5:
         keys = _keys(h5, path)

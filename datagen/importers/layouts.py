@@ -5,7 +5,11 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import io
+
 import numpy as np
+
+from dcorr.manifests.store import read_text
 
 from ..sources.posed import FORMAT
 from .common import ImporterError, matrix, quat_to_R, rel, write_posed
@@ -19,7 +23,7 @@ TUM_DIST = {"fr1": [0.2624, -0.9531, -0.0054, 0.0026, 1.1633], "fr2": [0.2312, -
 def _read_list(path: Path, numbers: int, names: int = 0) -> list[list]:
     """A TUM list file: each non-comment line has `numbers` numbers then `names` file names."""
     out = []
-    for k, ln in enumerate(path.read_text().splitlines(), start=1):
+    for k, ln in enumerate(read_text(path).splitlines(), start=1):
         if not ln.strip() or ln.startswith("#"):
             continue
         parts = ln.split()
@@ -69,7 +73,7 @@ def tum_to_posed(root: Path, out: Path, sensor: str = "fr1", max_dt: float = 0.0
 
 def _loadtxt(path: Path, shape: tuple[int, int]) -> np.ndarray | None:
     try:
-        a = np.loadtxt(path)
+        a = np.loadtxt(io.StringIO(read_text(path)))
     except ValueError:
         raise ImporterError(f"{path}: not a whitespace-separated matrix of numbers") from None
     return a if a.shape == shape else None
@@ -109,7 +113,7 @@ def stereo_rig_to_posed(gt_json: Path, out: Path, folder: Path | None = None) ->
     """A calibrated stereo rig (OpenCV stereoCalibrate output: K1, D1, K2, D2, R_1to2, t_1to2[_m],
     and `pairs` of [left, right] file names) → posed JSON with explicit left/right pairs."""
     try:
-        g = json.loads(Path(gt_json).read_text())
+        g = json.loads(read_text(gt_json))
     except (OSError, ValueError) as e:
         raise ImporterError(f"{gt_json}: not readable JSON ({e})") from None
     if not isinstance(g, dict):

@@ -25,10 +25,22 @@ def objects(root: Path) -> list[Path]:
     return sorted(p.parent.parent for p in Path(root).rglob("sparse/0") if p.is_dir())
 
 
+def _no_pairs_reason(stats: dict, min_covisible: int) -> str:
+    """Why an object gave no pair: unsupported camera models (say which), else too little covisibility."""
+    models = sorted({note.rsplit("camera model ", 1)[1].split()[0] for note in stats.get("skipped") or []
+                     if "camera model" in note})
+    if models:
+        n = len(stats["skipped"])
+        return f"camera model {', '.join(models)} not supported ({n} of {stats.get('registered')} images)"
+    return f"no pair shares ≥ {min_covisible} 3-D points"
+
+
 def _cap(doc_path: Path, n: int | None, seed: int) -> int:
     import json
 
-    doc = json.loads(doc_path.read_text())
+    from dcorr.manifests.store import read_text
+
+    doc = json.loads(read_text(doc_path))
     pairs, ov = doc.get("pairs") or [], doc.get("overlap") or []
     if n is not None and len(pairs) > n:
         keep = np.sort(np.random.default_rng(seed).choice(len(pairs), n, replace=False))
@@ -40,6 +52,9 @@ def _cap(doc_path: Path, n: int | None, seed: int) -> int:
 def mvimgnet_to_posed(root: Path, out: Path, max_objects: int | None = None, pairs_per_object: int | None = None,
                       min_covisible: int = 50, seed: int = 0) -> dict:
     root, out = Path(root), Path(out)
+    if out.resolve() == root.resolve() or root.resolve() in out.resolve().parents:
+        raise ImporterError(f"--out {out} is inside the MVImgNet root {root}: dcorr never writes into its inputs "
+                            "(the next scan would read the JSON files as data); give a folder outside it")
     found = objects(root)
     if not found:
         raise ImporterError(f"{root}: no object folder with sparse/0 (MVImgNet: <category>/<object>/sparse/0)")
@@ -51,14 +66,14 @@ def mvimgnet_to_posed(root: Path, out: Path, max_objects: int | None = None, pai
         name = "__".join(obj.relative_to(root).parts) or obj.name
         target = out / f"{name}.json"
         try:
-            colmap_to_posed(obj / "sparse" / "0", obj / "images", target, min_covisible=min_covisible)
+            stats = colmap_to_posed(obj / "sparse" / "0", obj / "images", target, min_covisible=min_covisible)
             n = _cap(target, pairs_per_object, seed)
         except ImporterError as e:
             skipped[name] = str(e).split(": ", 1)[-1][:120]
             continue
         if n == 0:
             target.unlink()
-            skipped[name] = f"no pair shares ≥ {min_covisible} 3-D points"
+            skipped[name] = _no_pairs_reason(stats, min_covisible)
             continue
         done.append(name)
         pairs += n

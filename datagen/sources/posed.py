@@ -240,7 +240,10 @@ def read_frame(path: str, i: int, long_side: int | None, max_pixels: int | None 
         notes.append(why)
     depth, why_d = _map(base, f, "depth", "depth_scale", size, max_pixels)
     disp, why_p = _map(base, f, "disparity", "disparity_scale", size, max_pixels)
-    notes += [w for w in (why_d, why_p) if w]
+    if why_d:  # say what the pair's labels become without it
+        notes.append(f"{why_d} (depth not used: labels from the pose only, epipolar)")
+    if why_p:
+        notes.append(f"{why_p} (disparity not used)")
     fr = make_frame(i, img, long_side, orig_size=size, name=_resolve(base, f["image"]), timestamp=f.get("timestamp"),
                     K=K, pose=T,
                     depth=depth, disparity=disp,
@@ -271,7 +274,15 @@ def frames(spec, indices: list[int], long_side: int | None, seed: int, max_pixel
 
 
 def inputs(spec) -> list[str]:
-    return [spec.path]
+    """The JSON and every image, depth and disparity map it names: a resume compares their sizes and
+    mtimes (a changed image or depth map changes the labels under the old keys), and --out may not
+    overlap any of them. A JSON that does not validate: itself only (the build records the skip)."""
+    try:
+        doc = load(spec.path)
+    except DcorrError:
+        return [spec.path]
+    base = Path(spec.path).resolve().parent
+    return [spec.path, *(_resolve(base, f[k]) for f in doc["frames"] for k in PATH_FIELDS if f.get(k))]
 
 
 def image(meta: dict, side: int):

@@ -223,7 +223,8 @@ def test_non_finite_and_absurd_values_are_refused_everywhere(small, tmp_path, ca
         p = dcorr(cmd, "--shards", str(ds), "--out", str(tmp_path / cmd), "--preset", "tiny", "--steps", "3", *extra,
                   check=False, timeout=300)
         assert p.returncode == 0, p.stderr[-2000:]
-        assert re.search(r"\d+ refused", p.stdout) and needle.split(": ", 1)[-1][:20] in p.stdout, p.stdout[-1000:]
+        assert re.search(r"\b1 distinct samples refused", p.stdout) and needle.split(": ", 1)[-1][:20] in p.stdout, \
+            p.stdout[-1000:]  # one bad sample, however often resampling reads it
         losses = [json.loads(x)["loss"] for x in (tmp_path / cmd / "metrics.jsonl").read_text().splitlines()]
         assert losses and all(np.isfinite(losses))
 
