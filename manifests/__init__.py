@@ -7,7 +7,7 @@ import importlib
 
 _LAZY = {"decode_sample": "codec", "encode_sample": "codec", "make_row": "codec", "table": "codec",
          "DatasetError": "errors", "DcorrError": "errors", "Layout": "layout", "Dataset": "reader",
-         "open_dataset": "reader", "MANIFEST_SCHEMA": "schema", "SCHEMA_VERSION": "schema",
+         "open_dataset": "reader", "read_manifests": "reader", "MANIFEST_SCHEMA": "schema", "SCHEMA_VERSION": "schema",
          "dcorr_version": "schema"}
 
 

@@ -51,7 +51,10 @@ def write_file(value, data: bytes, what: str = "--out") -> str:
     path = local_out(s, what)
     if path.is_dir():
         raise OutputError(f"{what} {s} is a folder: give a file name")
-    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:  # a file where a folder should be (/dev/full/x.png), a read-only parent
+        raise OutputError(f"{what} {s}: cannot make its folder ({e.strerror or e})") from None
     Store(str(path.parent)).write_bytes(path.name, data)
     return str(path)
 

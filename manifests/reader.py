@@ -1,4 +1,5 @@
-"""Reading datasets: manifests (with column projection), shard lists, mixture weights, samples.
+"""Reading datasets: manifests (with column projection; `read_manifests(DIR)` is the public snapshot
+reader), shard lists, mixture weights, samples.
 
 Every reader of dcorr data (loader, show, verify, stats, select, ablate, card) comes through here,
 so the rules live in one place:
@@ -353,6 +354,16 @@ def _read_manifest(f, names: list[str], schema: pa.Schema) -> pa.Table:
                 t = t.append_column(schema.field(n), pa.nulls(len(t), schema.field(n).type))
         t = t.select(names)
     return t if t.schema.equals(schema) else t.cast(schema)
+
+
+def read_manifests(root: str | Path, columns: list[str] | None = None, filter=None) -> pa.Table:
+    """The manifests of a dataset as one table — the way to query them while a build runs. Plain
+    globs over manifests/*.parquet are safe on finished datasets only: a running build's compaction
+    deletes unit files mid-query (FileNotFoundError) and, between writing a compacted file and
+    deleting the units it covers, a glob sees those rows twice; over shards/*.tar a glob also sees
+    tars not yet committed. This reads the committed files as a consistent snapshot (retried while
+    a compaction moves rows), each unit's rows once. `filter`: a pyarrow.dataset expression."""
+    return Dataset(root).manifests(columns, filter=filter)
 
 
 def open_dataset(root: str | Path) -> Dataset:

@@ -65,7 +65,7 @@ class Store:
                 raise DatasetError(f"{self.url}: dcorr reads and writes datasets on local paths and object stores "
                                    f"({', '.join(s + '://' for s in REMOTE_SCHEMES)}), not {scheme}://")
             self.root = self.url.rstrip("/")
-            if not self.root.split("://", 1)[1].strip("/"):
+            if not self.url.split("://", 1)[1].strip("/"):
                 raise DatasetError(f"{self.url}: no bucket after {scheme}:// (e.g. {scheme}://BUCKET/PREFIX)")
         else:
             self.root = _local(self.url)

@@ -12,7 +12,8 @@ from __future__ import annotations
 import importlib
 
 _LAZY = {"load_pruner": "checkpoint", "CorrMAE": "corrmae", "ENCODERS": "encoders", "Pruner": "pruner",
-         "pick_device": "runtime", "CorrMAEConf": "conf", "PrunerConf": "conf"}
+         "pick_device": "runtime", "CorrMAEConf": "conf", "PrunerConf": "conf", "PairDataset": "pairs",
+         "pad_collate": "pairs"}
 
 
 def __getattr__(name: str):

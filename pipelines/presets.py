@@ -7,7 +7,7 @@ recorded in every run's config (`train.preset`).
   tiny     sizes that run the whole `ablate` on 2 CPU cores in a few minutes: C = 16, M = 128,
            N = 256, tens of steps, batch 4, 8 pairs per build (for trying the path, not for results)
   cpu      the budget at which CorrMAE beats the trivial predictors on 2 CPU cores (README,
-           "Experiment"): C = 32, M = 256, batch 8, 3 000 steps (~6 min), lr 2e-3, and two options that
+           "Experiment"): C = 32, M = 256, batch 8, 2 000 steps (~5 min), lr 2e-3, and two options that
            are not the paper's — a kNN step in the decoder (--decoder-knn 8) and a random similarity
            per image with image swaps (--augment 1) — without which one synthetic scene is memorised
            (train loss falls, held-out loss stays above copy-nearest); fine-tuning C = 32, N = 256,
@@ -32,7 +32,7 @@ PRESETS: dict[str, dict[str, dict]] = {
     "tiny": {"pretrain": dict(_ARCH_SMALL, channels=16, steps=20, batch=4, num_kept=128, min_kept=16, lr=1e-3),
              "finetune": dict(_ARCH_SMALL, channels=16, steps=30, batch=4, num_corr=256, lr=1e-3),
              "build": {"max_pairs": 8}},
-    "cpu": {"pretrain": dict(_ARCH_SMALL, channels=32, steps=3000, batch=8, num_kept=256, min_kept=32, lr=2e-3,
+    "cpu": {"pretrain": dict(_ARCH_SMALL, channels=32, steps=2000, batch=8, num_kept=256, min_kept=32, lr=2e-3,
                              decoder_knn=8, augment=1.0),
             "finetune": dict(_ARCH_SMALL, channels=32, steps=300, batch=8, num_corr=256, lr=1e-3, eval_every=50),
             "build": {}},

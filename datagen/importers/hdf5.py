@@ -1,11 +1,13 @@
 """OANet / CLNet HDF5 dumps (yfcc-sift-2000-*.hdf5, sun3d-sift-2000-*.hdf5) → dcorr shards + manifests.
 
 Groups xs, ys, Rs, ts, ratios, mutuals, cx1s, cy1s, cx2s, cy2s, f1s, f2s, one dataset per pair
-"0", "1", …: xs (1, N, 4) normalised, ys (N, 1) the GT epipolar distance. Written through the
-same writer, row builder and label statistics as `dcorr build` (one unit, gate `gt`): pixels from
-the stored normalisation, gt_err = the dump's epipolar distances, kept = all (the dump has no
-filter), score = 1 − ratio, GT pose in meta. A pair whose t is zero or not finite has no epipolar
-geometry and is recorded as a skip (status error), not imported as ok.
+"0", "1", … — the same twelve in the train, val and test dumps (OANet dump_match/dataset.py writes
+one `data_type` list for every split; its test loader reads xs, ys, Rs, ts and the c*/f* groups):
+xs (1, N, 4) normalised, ys (N, 1) the GT epipolar distance. Written through the same writer, row
+builder and label statistics as `dcorr build` (one unit, gate `gt`): pixels from the stored
+normalisation, gt_err = the dump's epipolar distances, kept = all (the dump has no filter), score =
+1 − ratio, GT pose in meta. A pair whose t is zero or not finite has no epipolar geometry and is
+recorded as a skip (status error), not imported as ok.
 """
 from __future__ import annotations
 
@@ -16,6 +18,7 @@ import numpy as np
 from dcorr.manifests.codec import encode_sample
 from dcorr.manifests.layout import Layout, pair_key, unit_name, write_json
 from dcorr.manifests.reader import summary_doc
+from dcorr.manifests.values import MIN_BASELINE
 
 from ..conf import FilterConf, MatcherConf, UnitConf
 from ..labels import EPI_TH, Labels
@@ -69,7 +72,7 @@ def _one(unit: Unit, k: str, g: dict, path) -> tuple[dict, dict | None]:
                height1=_size(c2)[1], gate="gt")
     if len(ys) != len(xs):
         return {**row, "status": "error", "error": f"ys has {len(ys)} entries for {len(xs)} correspondences"}, None
-    if not np.all(np.isfinite(t)) or np.linalg.norm(t) < 1e-9 or not np.all(np.isfinite(R)):
+    if not np.all(np.isfinite(t)) or np.linalg.norm(t) <= MIN_BASELINE or not np.all(np.isfinite(R)):
         return {**row, "status": "error",
                 "error": "the GT pose is not finite or t is zero (no epipolar geometry)"}, None
     corr = np.c_[xs[:, :2] * K1[[0, 1], [0, 1]] + c1, xs[:, 2:] * K2[[0, 1], [0, 1]] + c2].astype(np.float32)

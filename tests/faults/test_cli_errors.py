@@ -189,7 +189,7 @@ def test_readers_say_one_line_on_broken_things(small, tmp_path, finetuned):
     os.truncate(tar, tar.stat().st_size // 3)
     last = sorted(r["pair_key"] for r in manifest(ds))[-1]
     one_line(dcorr("show", str(ds), last, "--out", str(tmp_path / "x.png"), check=False), 2, last)
-    one_line(dcorr("stats", str(small), "--plot", "/dev/full/x.png", check=False), 2, "cannot write the plot")
+    one_line(dcorr("stats", str(small), "--plot", "/dev/full/x.png", check=False), 2, "--plot /dev/full/x.png: cannot")
     one_line(dcorr("eval", "--shards", str(small), "--checkpoint", str(tmp_path), check=False), 2, "is a folder")
     one_line(dcorr("finetune", "--shards", str(small), "--init", str(tmp_path), "--out", str(tmp_path / "f"),
                    check=False), 2, "is a folder")
