@@ -11,7 +11,10 @@ on @13's GT-true sets against the trivial predictors (model/baselines.py).
                    scored held out and on its own training pairs (memorisation shows as the gap)
   --part ablate    `dcorr ablate --preset cpu`: the pilot (≥ 4 seeds of GT inliers vs 100 % outliers: the
                    SD of the paired difference), then the run — positive control, copy-init control, the
-                   outlier curve 0 / 10 / 25 / 50 % / the matcher's own level — with seeds from the pilot
+                   outlier curve 0 / 10 / 25 / 50 % / the matcher's own level — with seeds from the pilot,
+                   capped by --max-seeds (the 90-minute budget)
+  --part control   the positive control's two arms with --control-seeds seeds (beyond the budget), the
+                   report again
   --part schedule  no pre-training, fine-tuned with each LR schedule over the same seeds: does cosine or
                    step decay lower the seed SD of the endpoint (the mean of the last 3 evaluations)?
 
@@ -29,6 +32,8 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
+
+from dcorr.manifests.layout import DATASET_JSON
 
 BIN = Path(sys.executable).parent
 DCORR = str(BIN / "dcorr")
@@ -53,7 +58,7 @@ def data(out: Path) -> dict:
              "ft": (SCENES["ft"], ["--max-pairs", "60", "--seed", "0"]),
              "ev": (SCENES["ev"], ["--gaps", "60,90", "--stride", "3", "--max-pairs", "120", "--seed", "1"])}
     for k, (src, opts) in specs.items():
-        if not (d[k] / "dataset.json").exists():
+        if not (d[k] / DATASET_JSON).exists():
             run([DCORR, "build", "--source", src, "--matcher", "sift-nn", "--filter", "ransac", *opts, "--out",
                  str(d[k]), "--quiet"], threads=2)
     return d
@@ -63,9 +68,10 @@ def pretrain(run_dir: Path, shards, held: Path, extra: list[str], steps: int, ev
     if not (run_dir / "pretrain_eval.json").exists():
         cmd = [DCORR, "pretrain", *[a for s in shards for a in ("--shards", str(s))], "--eval-shards", str(held),
                "--out", str(run_dir), "--steps", str(steps), "--pretrain-on", "gt", *extra, "--quiet"]
+        resumed = (run_dir / "last.ckpt").exists()  # an interrupted bench: continue it, its wall is then partial
         t = time.perf_counter()
-        run(cmd + (["--eval-every", str(every)] if every else []))
-        (run_dir / "wall.json").write_text(json.dumps({"s": time.perf_counter() - t}))
+        run(cmd + (["--eval-every", str(every)] if every else []) + (["--resume"] if resumed else []))
+        (run_dir / "wall.json").write_text(json.dumps({"s": None if resumed else time.perf_counter() - t}))
     rep = json.loads((run_dir / "pretrain_eval.json").read_text())
     rep["wall_s"] = json.loads((run_dir / "wall.json").read_text())["s"] if (run_dir / "wall.json").exists() else None
     return rep
@@ -92,7 +98,7 @@ def part_curve(out: Path) -> None:
         cells = {c["step"]: c["model"] for c in r["curve"]}
         row = [f"{cells.get(c['step'], float('nan')):.5f}" if c["step"] in cells else "–" for c in first["curve"][::4]]
         print(f"| {name} | " + " | ".join(row) + f" | {r['model']:.5f} | {r['model_over_copy_nearest']:.2f} | "
-              f"{100 * r['pairs_worse_than_copy_nearest']:.0f} % | {r['wall_s'] / 60:.1f} min |")
+              f"{100 * r['pairs_worse_than_copy_nearest']:.0f} % | {wall(r)} |")
     plot_curve(out / "learning_curve.png", reps, first)
 
 
@@ -120,7 +126,7 @@ def plot_curve(path: Path, reps: dict, base: dict) -> None:
 def part_diagnose(out: Path) -> None:
     d = data(out)
     many = out / "data" / "many"
-    if not (many / "dataset.json").exists():  # 60 other rooms, 20 pairs each, none of @11 / @12 / @13
+    if not (many / DATASET_JSON).exists():  # 60 other rooms, 20 pairs each, none of @11 / @12 / @13
         srcs = [a for s in range(100, 160) for a in ("--source", f"synthetic:default@{s}")]
         run([DCORR, "build", *srcs, "--matcher", "sift-nn", "--filter", "ransac", "--gaps", "10,20,40,60,90",
              "--max-pairs", "20", "--out", str(many), "--quiet"], threads=2)
@@ -143,7 +149,11 @@ def part_diagnose(out: Path) -> None:
     for name, r in reps.items():
         tr = own_pairs(out / "diagnose" / re.sub(r"\W+", "_", name), variants[name][0][0])
         print(f"| {name} | {r['model']:.5f} | {r['model_over_copy_nearest']:.2f} | {tr:.5f} | {r['model'] / tr:.1f} "
-              f"| {r['wall_s'] / 60:.1f} min |")
+              f"| {wall(r)} |")
+
+
+def wall(r: dict) -> str:
+    return "resumed" if r["wall_s"] is None else f"{r['wall_s'] / 60:.1f} min"
 
 
 def own_pairs(run_dir: Path, shards: Path) -> float:
@@ -184,6 +194,17 @@ def part_ablate(out: Path, delta: float, min_seeds: int, max_seeds: int) -> None
     print(f"(ablate wall time, pilot included: {(time.perf_counter() - t) / 60:.1f} min on 2 cores, --jobs 2)")
 
 
+def part_control(out: Path, seeds: int, control_seeds: int) -> None:
+    """The positive control with more seeds than the other arms (`--control-seeds`): the one contrast
+    the run is checked on, sized past the 90-minute budget when the pilot asks for it."""
+    t = time.perf_counter()
+    abl = out / "ablate"
+    run(ablate_cmd(abl, seeds, "--control-seeds", str(control_seeds)))
+    print((abl / "ablation.md").read_text())
+    print(f"(the control's {control_seeds - seeds} extra seeds of both arms: {(time.perf_counter() - t) / 60:.1f} min "
+          "on 2 cores, --jobs 2)")
+
+
 def part_schedule(out: Path, seeds: int) -> None:
     """No pre-training, the preset's fine-tuning, constant vs step vs cosine LR, same seeds and data."""
     abl = out / "ablate" / "data"
@@ -214,16 +235,18 @@ def part_schedule(out: Path, seeds: int) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--part", default="all", choices=("curve", "diagnose", "ablate", "schedule", "all"))
+    ap.add_argument("--part", default="all", choices=("curve", "diagnose", "ablate", "control", "schedule", "all"))
     ap.add_argument("--out", type=Path, default=Path("out/ablation-direction-v3"))
     ap.add_argument("--delta", type=float, default=2.0, help="the Δ AP (points) the main run should resolve")
     ap.add_argument("--min-seeds", type=int, default=4)
     ap.add_argument("--max-seeds", type=int, default=4, help="the cap that keeps the ablation within 90 min")
+    ap.add_argument("--control-seeds", type=int, default=8, help="--part control: seeds of the positive control")
     ap.add_argument("--schedule-seeds", type=int, default=6)
     a = ap.parse_args()
     a.out.mkdir(parents=True, exist_ok=True)
     for part, fn in (("curve", lambda: part_curve(a.out)), ("diagnose", lambda: part_diagnose(a.out)),
                      ("ablate", lambda: part_ablate(a.out, a.delta, a.min_seeds, a.max_seeds)),
+                     ("control", lambda: part_control(a.out, a.max_seeds, a.control_seeds)),
                      ("schedule", lambda: part_schedule(a.out, a.schedule_seeds))):
         if a.part in (part, "all"):
             fn()

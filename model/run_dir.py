@@ -15,7 +15,8 @@ import json
 from pathlib import Path
 
 from dcorr.manifests.errors import DcorrError
-from dcorr.manifests.layout import Layout, flock_file
+from dcorr.manifests.layout import Layout
+from dcorr.manifests.lease import flock_file
 
 CONFIG, METRICS, LAST, LOCK = "config.json", "metrics.jsonl", "last.ckpt", ".lock"
 # recorded, not compared on --resume: how a run executes, not what it computes

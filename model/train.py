@@ -33,9 +33,9 @@ import torch
 from dcorr.manifests.errors import DcorrError
 from dcorr.manifests.schema import dcorr_version
 
-from . import run_dir
+from . import run_dir, train_eval
 from .checkpoint import init_pruner, load_checkpoint, save_checkpoint
-from .conf import ENDPOINTS, LoaderConf, TrainConf
+from .conf import LoaderConf, TrainConf
 from .corrmae import CorrMAE
 from .data import LoaderStarved, make_loader, merge_counts
 from .losses import beta_schedule, classification_loss, ess_start, essential_loss
@@ -324,7 +324,7 @@ def _train(conf: TrainConf, quiet: bool) -> Path:
         (run.out / run_dir.CONFIG).write_text(json.dumps({"train": _jsonable(conf), "dcorr_version": dcorr_version()},
                                                          indent=2))
     stop_at = conf.steps if conf.max_steps_this_run is None else min(conf.steps, run.step + conf.max_steps_this_run)
-    evaluator = _evaluator(conf, run)
+    evaluator = train_eval.evaluator(conf, run)
     try:
         with _progress(conf, quiet or run.rank != 0) as bar:
             task = bar.add_task(conf.kind, total=conf.steps, completed=run.step, loss="-", sps="-")
@@ -339,7 +339,7 @@ def _train(conf: TrainConf, quiet: bool) -> Path:
         if tb is not None:
             tb.close()
     _report_counts(run, quiet)
-    if run.rank == 0 and isinstance(evaluator, _PretrainEvaluator):
+    if run.rank == 0 and isinstance(evaluator, train_eval.PretrainEvaluator):
         evaluator.final(run.out)
     (run.out / f"shards_seen{'' if run.rank == 0 else f'.rank{run.rank}'}.json").write_text(
         json.dumps(sorted(run.seen_urls)))
@@ -394,58 +394,6 @@ def _after_step(run: _Run, loss, parts, stop_at: int, metrics, tb, evaluator, sh
         metrics.flush()
     if step % run.conf.save_every == 0 or step == stop_at:
         run.save()
-
-
-def _evaluator(conf: TrainConf, run: _Run):
-    """--eval-shards: pretrain scores reconstruction at every --eval-every K and at the end; finetune
-    its endpoints at every K (and at the end) when K is given."""
-    if not conf.eval_shards or run.rank:
-        return None
-    if conf.kind == "pretrain":
-        return _PretrainEvaluator(conf, run)
-    return _Evaluator(conf, run) if conf.eval_every else None
-
-
-class _PretrainEvaluator:
-    """Held-out reconstruction of the model and of the trivial predictors on the same masked sets
-    (`pretrain_eval.py`); the last one is RUN/pretrain_eval.json."""
-
-    def __init__(self, conf: TrainConf, run: _Run):
-        from .pretrain_eval import HeldOut
-
-        self.run, self.last = run, None
-        self.held = HeldOut(conf.eval_shards, conf.loader, conf.mae, seed=0)
-
-    def __call__(self, step: int) -> dict:
-        self.last = {"step": step, **self.held.report(self.run.model, self.run.device)}
-        return {"step": step, "pretrain_eval": {k: v for k, v in self.last.items() if k != "eval_shards"}}
-
-    def final(self, out: Path) -> None:
-        if self.last is None or self.last["step"] != self.run.step:
-            self(self.run.step)
-        curve = []
-        with open(out / run_dir.METRICS) as f:
-            for line in f:
-                rec = json.loads(line)
-                if "pretrain_eval" in rec:
-                    curve.append({"step": rec["step"], "model": rec["pretrain_eval"]["model"]})
-        tmp = out / "pretrain_eval.json.tmp"
-        tmp.write_text(json.dumps({**self.last, "curve": curve}, indent=2))
-        os.replace(tmp, out / "pretrain_eval.json")
-
-
-class _Evaluator:
-    """--eval-every K: the evaluation endpoints on --eval-shards (at the training N, the eval seed)."""
-
-    def __init__(self, conf: TrainConf, run: _Run):
-        self.run = run
-        self.lconf = LoaderConf(shards=tuple(conf.eval_shards), mode="eval", num_corr=conf.loader.num_corr, seed=0)
-
-    def __call__(self, step: int) -> dict:
-        from .evaluate import evaluate_model
-
-        rep = evaluate_model(self.run.model, self.lconf, self.run.device)["overall"]
-        return {"step": step, "eval": {k: rep[k] for k in (*ENDPOINTS, "n_pairs", "failures_ransac")}}
 
 
 def _tensorboard(path: Path):

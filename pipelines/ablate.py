@@ -195,8 +195,8 @@ def _check_config(out: Path, conf: AblateConf) -> None:
     cfg_file = out / "ablate.json"
     if cfg_file.exists():
         old = json.loads(cfg_file.read_text())
-        fixed = [k for k in cfg if k not in ("settings", "seeds", "device", "workers", "jobs", "gt_reference",
-                                             "controls", "endpoint")]
+        fixed = [k for k in cfg if k not in ("settings", "seeds", "control_seeds", "device", "workers", "jobs",
+                                             "gt_reference", "controls", "endpoint")]
         if any(old.get(k) != cfg.get(k) for k in fixed):
             raise DcorrError(f"{out} holds an ablation with another config (only --matchers, --seeds and --endpoint "
                              "may change); use a new --out")
@@ -242,13 +242,23 @@ def _cell_job(out: Path, setting: str, seed: int, conf: AblateConf, data: dict, 
     os.replace(tmp, cell)
 
 
-def _run_cells(conf: AblateConf, out: Path, settings: list[str], seeds: list[int], data: dict,
+def _seeds(conf: AblateConf, setting: str, n: int | None = None) -> list[int]:
+    """The seeds a setting is trained with: --seeds, and for the positive control's two arms at least
+    --control-seeds (the contrast the whole run is checked on may need more seeds than the others)."""
+    k = n if n is not None else conf.seeds
+    if setting in (GT_REFERENCE, POSITIVE_CONTROL):
+        k = max(k, conf.control_seeds or 0)
+    return [conf.seed + i for i in range(k)]
+
+
+def _run_cells(conf: AblateConf, out: Path, settings: list[str], seeds: int | None, data: dict,
                quiet: bool) -> list[dict]:
     """Every (setting, seed) cell, reusing finished ones; --jobs J runs J cells at once (one thread
-    each: small models use a core better one per process than two per model)."""
+    each: small models use a core better one per process than two per model). seeds: how many per
+    setting (None: --seeds), --control-seeds for the positive control's arms."""
     from .distribute import pool_map
 
-    cells = [(s, seed) for s in settings for seed in seeds]
+    cells = [(s, seed) for s in settings for seed in _seeds(conf, s, seeds)]
     todo = [(s, seed) for s, seed in cells if not _cell_file(out, s, seed).exists()]
     data = {**data, "pre": dict(data.get("pre", {}))}
     for s in sorted({s for s, _ in todo} - {BASELINE, COPY_INIT}):  # builds and held-out checks before the pool
@@ -269,7 +279,7 @@ def main(conf: AblateConf, out: Path, quiet: bool = False) -> Path:
     out = local_out(out)
     data = _prepare(conf, out, quiet)
     settings = _settings(conf, data["pre_has_gt"])
-    rows = _run_cells(conf, out, settings, [conf.seed + k for k in range(conf.seeds)], data, quiet)
+    rows = _run_cells(conf, out, settings, None, data, quiet)
     return write_outputs(out, rows, conf.endpoint)
 
 
@@ -308,7 +318,7 @@ def pilot(conf: AblateConf, out: Path, delta: float, quiet: bool = False) -> str
     data = _prepare(conf, out, quiet)
     arms, what = _pilot_arms(data)
     seeds = [conf.seed + k for k in range(max(PILOT_SEEDS, conf.seeds))]
-    rows = _run_cells(conf, out, arms, seeds, data, quiet)
+    rows = _run_cells(conf, out, arms, len(seeds), data, quiet)
     v = {a: [endpoint_value(r, conf.endpoint) for r in rows if r["setting"] == a] for a in arms}
     diff = np.subtract(v[arms[1]], v[arms[0]]) if len(arms) == 2 else np.sqrt(2) * (np.asarray(v[arms[0]]) -
                                                                                     np.mean(v[arms[0]]))

@@ -21,7 +21,8 @@ from dcorr.datagen.pairs import by_second, cap, chunk_pairs, select_pairs
 from dcorr.datagen.sources import SourceSpec, discover, probe, source_id
 from dcorr.datagen.worker import Unit, record_source_failure
 from dcorr.manifests.errors import DcorrError, Interrupted
-from dcorr.manifests.layout import DATASET_JSON, Layout, hold, pair_key, source_row_key, unit_name, write_json
+from dcorr.manifests.layout import DATASET_JSON, Layout, pair_key, source_row_key, unit_name, write_json
+from dcorr.manifests.lease import hold
 from dcorr.manifests.reader import Dataset, summary_doc
 from dcorr.model.runtime import check_device, pick_device
 

@@ -194,7 +194,7 @@ def show(
 def compact(root: Annotated[str, typer.Argument(help="dataset folder or URL")]):
     """Merge the unit manifests into few Parquet files (rows unchanged; builds do this at scale)."""
     from dcorr.manifests.compact import compact as run
-    from dcorr.manifests.layout import hold
+    from dcorr.manifests.lease import hold
 
     with hold(root):
         rep = run(root)
@@ -271,19 +271,6 @@ def select_cmd(
 
 from . import cli_bench, cli_import, cli_train  # noqa: E402, F401 - register their commands on `app`, after build's
 
-
-def option_tables() -> dict[str, str]:
-    """The README's option tables, generated (a test holds the README to them)."""
-    from .conf import AblateConf
-    from .options import table
-    from .presets import options
-
-    both, shared = cli_train.ablation_train_options()
-    own = collect(AblateConf)
-    return {"build-options": table(BUILD_OPTIONS), "exec-options": table(EXEC_OPTIONS),
-            "pretrain-options": table(options("pretrain")), "finetune-options": table(options("finetune")),
-            "eval-options": table(options("eval")),
-            "ablate-options": table(own) + "\n" + "\n".join(table(both).splitlines()[2:])}
 
 __all__ = ["app", "main"]
 

@@ -97,6 +97,9 @@ class AblateConf:
     build: dict = field(default_factory=dict)  # {"pretrain" | "finetune" | "eval": {build option: value}}
     seeds: int = field(default=1, metadata={"flag": "seeds", "min": 1,
                                             "help": "training seeds per cell (intervals need ≥ 2)"})
+    control_seeds: int | None = field(default=None, metadata={"flag": "control-seeds", "min": 2, "help":
+                                      "seeds of the positive control's two arms (GT inliers, 100 % outliers), "
+                                      "when more than --seeds"})
     seed: int = field(default=0, metadata={"flag": "seed", "min": 0, "help": "data seed and first training seed"})
     eval_seed: int = field(default=1, metadata={"flag": "eval-seed", "min": 0, "help": "seed of the evaluation build"})
     gt_reference: bool = field(default=True, metadata={"flag": "gt-reference",

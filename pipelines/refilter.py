@@ -25,7 +25,8 @@ from dcorr.datagen.worker import label_stats, pair_seed
 from dcorr.datagen.writer import UnitWriter
 from dcorr.manifests.codec import decode_sample, encode_sample, make_row
 from dcorr.manifests.geometry import primary_inliers, primary_labelled
-from dcorr.manifests.layout import DATASET_JSON, Layout, hold
+from dcorr.manifests.layout import DATASET_JSON, Layout
+from dcorr.manifests.lease import hold
 from dcorr.manifests.reader import Dataset, read_tar, summary_doc
 
 from .conf import BuildError

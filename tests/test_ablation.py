@@ -180,6 +180,11 @@ def test_ablate_same_putative_arms_mix_intervals_and_resume(tmp_path):
     pilot = dcorr(*ABLATE, "--matchers", "sift-nn", "--seeds", "2", "--out", str(out), "--pilot").stdout
     assert "4 seeds" in pilot and "paired difference (sift-nn+gt@1.0 − sift-nn+gt)" in pilot
     assert len(list((out / "cells").glob("sift-nn_gt-s*.json"))) == 4  # the pilot's 4 seeds; 2 reused
+    dcorr(*args, "--control-seeds", "4")  # the positive control's arms get 4 seeds (the pilot's), the others 2
+    doc = json.loads((out / "ablation.json").read_text())
+    res = {r["setting"]: r for r in doc["rows"]}
+    assert res["sift-nn+gt@1.0"]["seeds"] == res["sift-nn+gt"]["seeds"] == 4 and res["sift-nn"]["seeds"] == 2
+    assert doc["positive_control"]["seeds"] == 4 and res["sift-nn"]["vs_gt_seeds"] == 2
 
 
 @pytest.mark.slow

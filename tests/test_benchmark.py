@@ -192,3 +192,33 @@ def test_a_hostile_npz_is_refused_without_running_anything(tmp_path):
     one_line(dcorr("import", "megadepth-npz", str(npz), "--root", str(tmp_path), "--out", str(tmp_path / "x.json"),
                    check=False), 2, "refused pickle global")
     assert not marker.exists()
+
+
+def test_the_safe_npz_reader_equals_numpys_own_on_data(tmp_path):
+    """Independent truth: numpy's own (unsafe) loader on a file of the scene-info's kinds of members —
+    str / None object arrays, object arrays of float / float32 arrays, tuples with numpy scalars, a
+    2-D object array, plain numeric arrays — gives the same values as the stack machine."""
+    from dcorr.datagen.importers.safe_npz import read_npz
+
+    rng = np.random.default_rng(0)
+    members = {"paths": _objects(["a/b.jpg", None, "c.jpg"]),
+               "K": _objects([rng.normal(size=(3, 3)), None, rng.normal(size=(3, 3)).astype(np.float32)]),
+               "pairs": _objects([((0, 1), np.float64(0.25), rng.normal(size=(2, 2))), ((1, 2), 0.5, np.zeros(0))]),
+               "grid": np.array([[1, "x"], [None, 2.5]], dtype=object),
+               "overlap": rng.random((3, 3)), "ids": np.arange(5, dtype=np.int16)}
+    np.savez(tmp_path / "m.npz", **members)
+    ours, ref = read_npz(str(tmp_path / "m.npz")), dict(np.load(tmp_path / "m.npz", allow_pickle=True))
+
+    def same(a, b) -> bool:
+        if isinstance(b, np.ndarray):
+            if not isinstance(a, np.ndarray) or a.shape != b.shape or a.dtype != b.dtype:
+                return False
+            return all(same(x, y) for x, y in zip(a.ravel(), b.ravel(), strict=True)) if b.dtype == object \
+                else bool(np.array_equal(a, b))
+        if isinstance(b, tuple):
+            return isinstance(a, tuple) and len(a) == len(b) and all(same(x, y) for x, y in zip(a, b, strict=True))
+        return a == b
+
+    assert ours.keys() == ref.keys()
+    for k in ref:
+        assert same(ours[k], ref[k]), k

@@ -187,16 +187,18 @@ def test_build_flags_and_spec_keys_come_from_the_dataclasses():
     assert dataclasses.fields(BuildConf)  # (a frozen dataclass tree)
 
 
-def test_readme_option_tables_are_the_generated_ones():
-    """Every command's option table in the README is the one the dataclasses generate (build, its
-    execution options, pretrain, finetune, eval, ablate)."""
-    from dcorr.pipelines.cli import option_tables
+def test_the_docs_generated_tables_are_the_generated_ones():
+    """Every command's option table and the manifest schema, in README.md or docs/*.md, are what the
+    dataclasses and manifests/schema.py generate; each sits in exactly one file."""
+    from dcorr.pipelines.doc_blocks import blocks, body
 
-    text = (REPO / "README.md").read_text()
-    for name, want in option_tables().items():
-        assert f"<!-- {name}:start -->" in text, f"README lacks the {name} table"
-        body = text.split(f"<!-- {name}:start -->\n")[1].split(f"\n<!-- {name}:end -->")[0]
-        assert body == want, f"README's {name} table is stale: regenerate it (option_tables() in pipelines/cli.py)"
+    files = [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))]
+    texts = {f.name: f.read_text() for f in files}
+    for name, want in blocks().items():
+        where = [f for f, t in texts.items() if body(t, name) is not None]
+        assert len(where) == 1, f"the {name} table should be in exactly one doc file, found in {where}"
+        assert body(texts[where[0]], name) == want, f"{where[0]}'s {name} table is stale: run python -m " \
+            "dcorr.pipelines.doc_blocks README.md docs/*.md"
 
 
 def test_many_unit_manifests_read_as_one_table_with_old_files_and_filters(tmp_path):
@@ -232,3 +234,36 @@ def test_many_unit_manifests_read_as_one_table_with_old_files_and_filters(tmp_pa
     assert rep["overall"]["pairs_ok"] == sum(r["status"] == "ok" for r in rows)
     hint = dcorr("stats", str(lay.root))
     assert f"{COMPACT_AT} unit manifests not compacted" in hint.stderr and "dcorr compact" in hint.stderr
+
+
+def _anchor(heading: str) -> str:
+    """GitHub's anchor of a Markdown heading: lower case, punctuation dropped, spaces to '-'."""
+    import re
+
+    h = heading.strip().lower()
+    h = re.sub(r"[^\w\- ]", "", h)
+    return h.replace(" ", "-")
+
+
+def test_the_readme_is_a_front_door_and_every_link_resolves():
+    """README.md ≤ 350 lines; every relative link in it and in docs/*.md points at a file that exists
+    and, with a #fragment, at a heading that exists in it."""
+    import re
+
+    readme = REPO / "README.md"
+    assert len(readme.read_text().splitlines()) <= 350
+    files = [readme, *sorted((REPO / "docs").glob("*.md"))]
+    assert len(files) >= 8
+    checked = 0
+    for f in files:
+        for target in re.findall(r"\]\(([^)\s]+)\)", f.read_text()):
+            if re.match(r"^[a-z]+://", target) or target.startswith("mailto:"):
+                continue
+            path, _, frag = target.partition("#")
+            dest = (f.parent / path).resolve() if path else f
+            assert dest.exists(), f"{f.name}: link {target!r} → {dest} does not exist"
+            if frag:
+                heads = [_anchor(h) for h in re.findall(r"^#+ (.+)$", dest.read_text(), re.M)]
+                assert frag in heads, f"{f.name}: link {target!r}: no heading #{frag} in {dest.name} ({heads})"
+            checked += 1
+    assert checked >= 20

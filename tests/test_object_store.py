@@ -115,6 +115,68 @@ def test_a_second_build_is_refused_by_a_fresh_lease(s3):
     dcorr("build", *BUILD, "--out", url, "--workers", "1", env=s3["env"])  # a stale lease is taken over
 
 
+def _take(lay, k, go, won, lost) -> None:
+    from dcorr.manifests.errors import DatasetError
+    from dcorr.manifests.lease import _acquire, _holder
+
+    go.wait()
+    try:
+        _acquire(lay, {**_holder(), "taker": k})  # a live pid: a dead one's lease is stale at once
+        won.append(k)
+    except DatasetError as e:
+        lost.append(str(e))
+
+
+def test_two_builds_at_the_same_instant_cannot_both_take_the_lease(s3):
+    """Regression: read-then-write let both of two simultaneous builds take the lease (1 of 2 tries).
+    The lease is now created with the store's conditional write: of 8 racing takers exactly one wins,
+    in every round, also when they race to replace a stale lease."""
+    import threading
+
+    from dcorr.manifests.layout import Layout
+
+    for stale in (False, True):
+        for r in range(3):
+            url = f"s3://dcorr-test/race-{int(stale)}-{r}"
+            if stale:
+                s3["fs"].pipe(url.split("://")[1] + "/.lock", json.dumps({"heartbeat": time.time() - 3600}).encode())
+            lay, won, lost, go = Layout(url), [], [], threading.Barrier(8)
+            threads = [threading.Thread(target=_take, args=(lay, k, go, won, lost)) for k in range(8)]
+            for t in threads:
+                t.start()
+            for t in threads:
+                t.join()
+            assert len(won) == 1 and len(lost) == 7, (stale, won, lost[:2])
+            held = json.loads(s3["fs"].cat(url.split("://")[1] + "/.lock"))
+            assert held["taker"] == won[0]
+
+
+@pytest.mark.parametrize("lease", [b'"just a string"', b"[1, 2, 3]", b'{"heartbeat": "soon", "pid": 1}',
+                                   b"not json at all", b'{"pid": 1, "host": "h", "heartbeat": 1e12}'])
+def test_a_malformed_lease_is_stale_not_a_traceback_or_a_lock_for_good(s3, lease):
+    """Regression: a string heartbeat or a JSON list was a traceback; a heartbeat far in the future
+    locked the prefix for good."""
+    url = f"s3://dcorr-test/malformed-{abs(hash(lease)) % 10_000}"
+    s3["fs"].pipe(url.split("://")[1] + "/.lock", lease)
+    p = dcorr("build", *BUILD, "--out", url, "--workers", "1", env=s3["env"], check=False)
+    assert p.returncode == 0, p.stderr[-1500:]
+    assert not s3["fs"].exists(url.split("://")[1] + "/.lock")  # taken over, then released
+
+
+def test_file_outputs_at_an_object_store_url_go_through_the_store(s3, tmp_path):
+    """Regression: select --out / stats --plot / show --out at s3://… wrote a local folder named s3:."""
+    url = "s3://dcorr-test/outputs-ds"
+    dcorr("build", *BUILD, "--out", url, "--workers", "1", env=s3["env"])
+    dcorr("select", url, "--select", "count=3;seed=0", "--out", "s3://dcorr-test/outputs/sub.json", env=s3["env"],
+          cwd=tmp_path)
+    assert json.loads(s3["fs"].cat("dcorr-test/outputs/sub.json"))["pairs"] == 3
+    dcorr("stats", url, "--plot", "s3://dcorr-test/outputs/stats.png", env=s3["env"], cwd=tmp_path)
+    assert s3["fs"].cat("dcorr-test/outputs/stats.png")[:4] == b"\x89PNG"
+    dcorr("show", url, "--worst", "2", "--out", "s3://dcorr-test/outputs/worst", env=s3["env"], cwd=tmp_path)
+    assert len([p for p in s3["fs"].ls("dcorr-test/outputs/worst") if p.endswith(".png")]) == 2
+    assert not any(p.name.endswith(":") for p in tmp_path.iterdir())
+
+
 def test_wrong_bucket_and_missing_credentials_are_one_line_before_any_write(s3):
     p = dcorr("build", *BUILD, "--out", "s3://no-such-bucket/ds", env=s3["env"], check=False)
     assert p.returncode == 2 and "no-such-bucket" in p.stderr and len(p.stderr.strip().splitlines()) == 1

@@ -213,3 +213,43 @@ def test_image_folder_intrinsics_are_picked_up(shared_data, tmp_path):
     K = np.loadtxt(shared_data / "leuven" / "K.txt")
     assert s["meta"]["filter_model_kind"] == "E" and s["meta"]["normalisation"]["kind"] == "intrinsics"
     assert np.allclose(s["meta"]["frames"][0]["K"], K) and np.allclose(s["meta"]["frames"][1]["K"], K)
+
+
+def test_ransac_exceptions_on_real_pairs_are_counted_failures_and_usac_scores_them(shared_data, tmp_path):
+    """The pinned OpenCV's cv2.RANSAC raised `solvePoly: Assertion coeffs[n] > DBL_EPSILON` on most
+    real indoor pairs (SIFT ratio matches, normalised points, 1e-3); metrics.py made each an
+    uncounted inf. Every exception is now a failure naming OpenCV's message, counted by summarise,
+    and MAGSAC++ scores the same pairs. The count below is independent truth: the same call made
+    directly on cv2."""
+    import cv2
+    import numpy as np
+
+    from dcorr.manifests.geometry import network_coords
+    from dcorr.model import pose
+    from dcorr.model.conf import PoseConf
+    from dcorr.model.metrics import summarise
+
+    posed = tmp_path / "rig.json"
+    dcorr("import", "stereo", str(shared_data / "stereo_chessboard" / "gt.json"), "--out", str(posed))
+    out, _ = build(tmp_path, posed, extra=["--matcher", "sift-ratio"])
+    raised = failed = usac_ok = 0
+    records = []
+    for s in read_samples(out).values():
+        x = network_coords(s["corr"], s["meta"]).astype(np.float64)
+        cv2.setRNGSeed(7)  # RANSAC's samples from OpenCV's global RNG: the same draws for both calls
+        try:
+            cv2.findEssentialMat(x[:, :2], x[:, 2:], np.eye(3), method=cv2.RANSAC, prob=0.99999, threshold=1e-3,
+                                 maxIters=10000)
+        except cv2.error:
+            raised += 1
+        cv2.setRNGSeed(7)
+        est = pose.estimate(x[:, :2], x[:, 2:], PoseConf(estimator="opencv-ransac"))
+        failed += bool(est.failure and est.failure.startswith("opencv:"))
+        usac = pose.estimate(x[:, :2], x[:, 2:], PoseConf())
+        usac_ok += usac.ok
+        records.append({"err_dlt": 0.0, "err_ransac": float("inf") if not est.ok else 1.0, "fail_dlt": None,
+                        "fail_ransac": est.failure, "p": 1, "r": 1, "f": 1, "ap": 1.0})
+    print(f"cv2.RANSAC raised on {raised} of {len(records)} real pairs; MAGSAC++ estimated {usac_ok}")
+    assert failed == raised  # every exception is a failure with OpenCV's message, no other path
+    assert usac_ok == len(records)
+    assert summarise(records)["failures_ransac"] >= raised

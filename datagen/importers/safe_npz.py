@@ -103,47 +103,77 @@ def _pop_mark(stack: list) -> list:
     raise NpzError("malformed pickle (no MARK)")
 
 
-def _step(name: str, arg, stack: list, memo: dict) -> None:  # noqa: C901 - one opcode table
-    if name in _PUSH_ARG:
-        stack.append(arg.encode("latin-1") if name in ("SHORT_BINSTRING", "BINSTRING") else arg)
-    elif name in _CONST:
-        stack.append([] if name == "EMPTY_LIST" else {} if name == "EMPTY_DICT" else _CONST[name])
-    elif name == "MARK":
-        stack.append(_Mark())
-    elif name in ("TUPLE", "LIST"):
-        items = _pop_mark(stack)
-        stack.append(tuple(items) if name == "TUPLE" else list(items))
-    elif name in ("TUPLE1", "TUPLE2", "TUPLE3"):
-        n = int(name[-1])
-        items = stack[-n:]
-        del stack[-n:]
-        stack.append(tuple(items))
-    elif name in ("APPEND", "APPENDS", "SETITEM", "SETITEMS"):
-        items = [stack.pop()] if name == "APPEND" else stack[-2:] if name == "SETITEM" else _pop_mark(stack)
-        if name == "SETITEM":
-            del stack[-2:]
-        target = stack[-1]
-        if name.startswith("APPEND"):
-            target.extend(items)
-        else:
-            target.update(zip(items[::2], items[1::2], strict=True))
-    elif name in ("GLOBAL", "STACK_GLOBAL"):
-        mod, attr = arg.split(" ", 1) if name == "GLOBAL" else stack[-2:]
-        if name == "STACK_GLOBAL":
-            del stack[-2:]
-        if (mod, attr) not in ALLOWED:
-            raise NpzError(f"refused pickle global {mod}.{attr} (only numpy arrays and plain data are read)")
-        stack.append(ALLOWED[(mod, attr)])
-    elif name == "REDUCE":
-        args = stack.pop()
-        stack.append(_reduce(stack.pop(), args))
-    elif name == "BUILD":
-        state = stack.pop()
-        stack.append(_build(stack.pop(), state))
-    elif name in ("BINGET", "LONG_BINGET", "GET"):
-        stack.append(memo[arg])
-    else:
+def _push(name, arg, stack, memo):
+    stack.append(arg.encode("latin-1") if name in ("SHORT_BINSTRING", "BINSTRING") else arg)
+
+
+def _const(name, arg, stack, memo):
+    stack.append([] if name == "EMPTY_LIST" else {} if name == "EMPTY_DICT" else _CONST[name])
+
+
+def _mark(name, arg, stack, memo):
+    stack.append(_Mark())
+
+
+def _sequence(name, arg, stack, memo):
+    items = _pop_mark(stack)
+    stack.append(tuple(items) if name == "TUPLE" else list(items))
+
+
+def _tuple_n(name, arg, stack, memo):
+    n = int(name[-1])
+    items = stack[-n:]
+    del stack[-n:]
+    stack.append(tuple(items))
+
+
+def _append(name, arg, stack, memo):
+    items = [stack.pop()] if name == "APPEND" else _pop_mark(stack)
+    stack[-1].extend(items)
+
+
+def _setitems(name, arg, stack, memo):
+    items = stack[-2:] if name == "SETITEM" else _pop_mark(stack)
+    if name == "SETITEM":
+        del stack[-2:]
+    stack[-1].update(zip(items[::2], items[1::2], strict=True))
+
+
+def _global(name, arg, stack, memo):
+    mod, attr = arg.split(" ", 1) if name == "GLOBAL" else stack[-2:]
+    if name == "STACK_GLOBAL":
+        del stack[-2:]
+    if (mod, attr) not in ALLOWED:
+        raise NpzError(f"refused pickle global {mod}.{attr} (only numpy arrays and plain data are read)")
+    stack.append(ALLOWED[(mod, attr)])
+
+
+def _reduce_op(name, arg, stack, memo):
+    args = stack.pop()
+    stack.append(_reduce(stack.pop(), args))
+
+
+def _build_op(name, arg, stack, memo):
+    state = stack.pop()
+    stack.append(_build(stack.pop(), state))
+
+
+def _get(name, arg, stack, memo):
+    stack.append(memo[arg])
+
+
+# the opcodes a numpy object array's pickle uses, each rebuilding data only; any other is refused
+OPS = {**dict.fromkeys(_PUSH_ARG, _push), **dict.fromkeys(_CONST, _const), "MARK": _mark,
+       **dict.fromkeys(("TUPLE", "LIST"), _sequence), **dict.fromkeys(("TUPLE1", "TUPLE2", "TUPLE3"), _tuple_n),
+       **dict.fromkeys(("APPEND", "APPENDS"), _append), **dict.fromkeys(("SETITEM", "SETITEMS"), _setitems),
+       **dict.fromkeys(("GLOBAL", "STACK_GLOBAL"), _global), "REDUCE": _reduce_op, "BUILD": _build_op,
+       **dict.fromkeys(("BINGET", "LONG_BINGET", "GET"), _get)}
+
+
+def _step(name: str, arg, stack: list, memo: dict) -> None:
+    if name not in OPS:
         raise NpzError(f"refused pickle opcode {name}")
+    OPS[name](name, arg, stack, memo)
 
 
 def load_pickle_data(data: bytes):

@@ -26,10 +26,23 @@ def _load() -> dict[str, Protocol]:
 NAMES = ("superglue", "loftr", "oanet", "gluefactory")
 
 
+def protocols_table() -> str:
+    """The protocols as a Markdown table (docs/benchmarks.md holds exactly this)."""
+    rows = ["| protocol | estimator | threshold | confidence | cut-off | matcher input | reports first | reference |",
+            "|---|---|---|---|---|---|---|---|"]
+    for p in _load().values():
+        th = f"{p.pose.threshold_px:g} px ÷ focal ({p.pose.focal_rule})" if p.pose.threshold_px is not None \
+            else f"{p.pose.threshold:g} normalised"
+        prob = "PoseLib's default" if p.pose.estimator == "poselib" else f"{p.pose.prob:g}"
+        rows.append(f"| `{p.name}` | {p.pose.estimator} | {th} | {prob} | {p.pose.distance:g} | "
+                    f"{f'long side {p.resize}' if p.resize else 'original size'} | {p.table.upper()} | {p.reference} |")
+    return "\n".join(rows)
+
+
 def protocol(name: str) -> Protocol:
     if name not in NAMES:
         raise DcorrError(f"--protocol {name!r}: one of {', '.join(NAMES)}")
     return _load()[name]
 
 
-__all__ = ["NAMES", "Protocol", "protocol"]
+__all__ = ["NAMES", "Protocol", "protocol", "protocols_table"]

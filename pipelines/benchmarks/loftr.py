@@ -10,7 +10,7 @@ from .base import Protocol
 PROTOCOL = Protocol(
     name="loftr",
     pose=PoseConf(estimator="opencv-ransac", threshold_px=0.5, prob=0.99999, distance=50.0, focal_rule="fx0fy1"),
-    resize=0,
+    resize=840,  # MegaDepth-1500 (ScanNet-1500: imported at 640 × 480, below it)
     table="auc",
     reference="zju3dv/LoFTR src/utils/metrics.py estimate_pose, error_auc",
 )

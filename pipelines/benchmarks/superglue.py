@@ -11,7 +11,7 @@ from .base import Protocol
 PROTOCOL = Protocol(
     name="superglue",
     pose=PoseConf(estimator="opencv-ransac", threshold_px=1.0, prob=0.99999, distance=50.0, focal_rule="fx0fy1"),
-    resize=0,  # the pair list's images at the size `import pairs --resize` wrote
+    resize=1600,  # YFCC: --resize 1600 (ScanNet: imported at 640 × 480 with `import pairs --resize`, below it)
     table="auc",
     reference="magicleap/SuperGluePretrainedNetwork models/utils.py estimate_pose, pose_auc",
 )

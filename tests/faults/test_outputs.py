@@ -125,3 +125,31 @@ def test_gpu_prepare_refuses_a_folder_it_did_not_make(tmp_path):
     for bad in ("/", ".", ".."):
         assert subprocess.run(["bash", str(REPO / "bench" / "gpu_prepare.sh"), bad], cwd=REPO, capture_output=True,
                               timeout=60).returncode == 2
+
+
+def test_object_store_staging_is_private_and_never_follows_a_planted_link(tmp_path, monkeypatch):
+    """Regression: staging was <tmp>/dcorr-staging/<sha1(url)[:16]>, a predictable shared path, and a
+    `.tmp` symlink planted there was followed (folders created and removed in its target)."""
+    import hashlib
+    import stat
+
+    from dcorr.manifests.layout import Layout, staging_root
+
+    monkeypatch.setenv("DCORR_STAGING", str(tmp_path / "shared-tmp"))
+    monkeypatch.delenv("DCORR_STAGING_SESSION", raising=False)
+    url = "memory://dcorr-staging-test/ds"
+    victim = tmp_path / "victim"
+    victim.mkdir()
+    (victim / "precious").write_text("keep")
+    h = hashlib.sha1(url.encode()).hexdigest()[:16]
+    olds = (tmp_path / "shared-tmp" / h, tmp_path / "shared-tmp" / "dcorr-staging" / h)  # the old code's paths
+    for old in olds:
+        old.mkdir(parents=True)
+        (old / ".tmp").symlink_to(victim)  # a link an attacker planted where the old code staged
+    dcorr("build", "--source", "synthetic:small", "--max-pairs", "2", "--out", url, "--quiet", "--workers", "1")
+    assert sorted(p.name for p in victim.iterdir()) == ["precious"]
+    work = staging_root(url)
+    assert work not in olds and not any(str(work).startswith(str(o)) for o in olds)
+    st = os.stat(work.parent)
+    assert stat.S_IMODE(st.st_mode) == 0o700 and st.st_uid == os.getuid()
+    assert Layout(url).work == work  # the same folder for the build's own processes
