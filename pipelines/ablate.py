@@ -198,8 +198,8 @@ def _check_config(out: Path, conf: AblateConf) -> None:
         fixed = [k for k in cfg if k not in ("settings", "seeds", "control_seeds", "device", "workers", "jobs",
                                              "gt_reference", "controls", "endpoint")]
         if any(old.get(k) != cfg.get(k) for k in fixed):
-            raise DcorrError(f"{out} holds an ablation with another config (only --matchers, --seeds and --endpoint "
-                             "may change); use a new --out")
+            raise DcorrError(f"{out} holds an ablation with another config (only --matchers, --seeds, "
+                             "--control-seeds and --endpoint may change); use a new --out")
     cfg_file.write_text(json.dumps(cfg, indent=2))
 
 
