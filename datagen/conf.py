@@ -14,7 +14,9 @@ from .matchers import matchers_help
 
 MAX_PIXELS = 1 << 28  # 268 MP: larger headers are refused before decoding (decompression-bomb guard)
 DEFAULT_LONG_SIDE = 1600  # matching resolution cap (px) unless --resize says otherwise (0: none)
+MAX_LONG_SIDE = 8192  # --resize / --upscale: the largest matching image (an 8192² RGB frame is 192 MiB)
 PAIR_MODES = ("sequential", "exhaustive", "overlap")
+PRECISIONS = ("auto", "fp32")
 
 
 @dataclass(frozen=True)
@@ -28,8 +30,16 @@ class MatcherConf:
                                                     "help": "keypoints per image (SIFT; learned extractors' top-k)"})
     weights: str | None = field(default=None, metadata={"flag": "weights",
                                                         "help": "learned matchers: your own matcher checkpoint"})
-    max_side: int | None = field(default=None, metadata={"flag": "max-side", "min": 32,
+    max_side: int | None = field(default=None, metadata={"flag": "max-side", "min": 32, "max": MAX_LONG_SIDE,
                                                          "help": "learned: long side (LightGlue 1024, LoFTR 640)"})
+    matcher_upscale: bool = field(default=False, metadata={"flag": "matcher-upscale", "help": "learned: enlarge "
+                                  "images smaller than --max-side to it (cvg/LightGlue's extractor resize does)"})
+    detection_threshold: float = field(default=0.0, metadata={"flag": "detection-threshold", "min": 0.0, "max": 1.0,
+                                       "help": "ALIKED: every keypoint scoring above it (the authors' threshold "
+                                       "mode, 0.2); 0 = the --n-features best"})
+    matcher_precision: str = field(default="auto", metadata={"flag": "matcher-precision", "choices": PRECISIONS,
+                                   "help": "learned: auto (half precision on CUDA) | fp32 (full precision, as "
+                                   "the authors' code runs)"})
 
 
 @dataclass(frozen=True)
@@ -80,8 +90,12 @@ class UnitConf:
 
     matcher: MatcherConf = field(default_factory=MatcherConf)
     filter: FilterConf = field(default_factory=FilterConf)
-    resize: int = field(default=DEFAULT_LONG_SIDE, metadata={"flag": "resize", "min": 0, "min_nonzero": 32, "help":
+    resize: int = field(default=DEFAULT_LONG_SIDE, metadata={"flag": "resize", "min": 0, "min_nonzero": 32,
+                                                             "max": MAX_LONG_SIDE, "help":
                         "long side for matching (px; 0 = the original size); coordinates stay in original pixels"})
+    upscale: bool = field(default=False, metadata={"flag": "upscale", "help": "enlarge images smaller than --resize "
+                          "to it, as SuperGlue's --resize, LoFTR's and glue-factory's test loaders do (default: "
+                          "only shrink)"})
     min_motion_px: float = field(default=2.0, metadata={"flag": "min-motion", "min": 0.0, "help":
                                  "median motion (true under GT, else the filter's inliers') below this (px) → static"})
     min_matches: int = field(default=30, metadata={"flag": "min-matches", "min": 8, "help":
@@ -92,11 +106,12 @@ class UnitConf:
                                                         "help": "samples per tar at most"})
     shard_maxsize: float = field(default=512e6, metadata={"flag": "shard-maxsize", "min": 1e4,
                                                           "help": "bytes per tar at most"})
-    min_gt_inliers: int = field(default=5, metadata={"flag": "min-gt-inliers", "min": 1, "help":
-                                "GT: fewer GT-true putatives → too_few_matches (the filter never drops a GT pair)"})
+    min_gt_inliers: int = field(default=5, metadata={"flag": "min-gt-inliers", "min": 0, "help":
+                                "GT: fewer GT-true putatives → too_few_matches (the filter never drops a GT pair; "
+                                "0: no GT gate, as `dcorr benchmark` builds)"})
     max_pixels: int = field(default=MAX_PIXELS, metadata={"flag": "max-pixels", "min": 1, "help":
                             "image headers above this many pixels are refused (decompression-bomb guard)"})
 
 
-__all__ = ["DEFAULT_LONG_SIDE", "MAX_PIXELS", "PAIR_MODES", "FilterConf", "MatcherConf", "PairConf", "Runtime",
-           "UnitConf"]
+__all__ = ["DEFAULT_LONG_SIDE", "MAX_LONG_SIDE", "MAX_PIXELS", "PAIR_MODES", "FilterConf", "MatcherConf", "PairConf",
+           "Runtime", "UnitConf"]

@@ -66,6 +66,20 @@ def make_frame(index: int, image: np.ndarray, long_side: int | None, orig_size: 
     return Frame(index=index, image=small, orig_size=tuple(orig_size or (w, h)), scale=scale, **kw)
 
 
+def enlarge(frame: Frame, long_side: int | None) -> Frame:
+    """--upscale: a frame smaller than long_side enlarged to it, size round(w·s) × round(h·s) with
+    cv2.INTER_LINEAR (SuperGlue's process_resize and cv2.resize, LoFTR's test loader). Only the
+    matching image changes: correspondences, depth and labels stay in original pixels."""
+    w, h = frame.orig_size
+    if not long_side or max(w, h) >= long_side:
+        return frame
+    scale = long_side / max(w, h)
+    frame.image = cv2.resize(frame.image, (max(1, round(w * scale)), max(1, round(h * scale))),
+                             interpolation=cv2.INTER_LINEAR)
+    frame.scale = scale
+    return frame
+
+
 def not_regular(path: str) -> str | None:
     """Why `path` must not be opened (missing, a FIFO, socket or device: a FIFO would block the
     reader forever), or None for a regular file (a symlink to one is fine)."""

@@ -17,6 +17,7 @@ from dcorr.manifests.errors import StoreError
 
 from .conf import Runtime, UnitConf
 from .matchers import LEARNED, make_matcher
+from .frames import enlarge
 from .sources import read_frames
 from .worker import Unit, UnitAborted, abort_if_fatal, base_row, pair_key, process_pair
 from .writer import UnitWriter
@@ -74,6 +75,8 @@ class UnitRun:
         try:
             for idx, frame in read_frames(self.unit.source, needed, self.conf.resize or None, self.conf.seed,
                                           self.conf.max_pixels):
+                if self.conf.upscale and not isinstance(frame, str):
+                    frame = enlarge(frame, self.conf.resize)
                 self.add_frame(idx, frame)
             self.flush_batch()
             self.drain(everything=True)

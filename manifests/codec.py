@@ -80,7 +80,7 @@ _HEADER = re.compile(r"\{'descr': '([<>|=][a-z]\d+)', 'fortran_order': (False|Tr
 _HEADER_LEN = {(1, 0): ("<H", 10), (2, 0): ("<I", 12)}  # version → (length field, offset of the header)
 
 
-def _npy_header(data: bytes) -> tuple[tuple[int, ...], bool, np.dtype, int]:
+def npy_header(data: bytes) -> tuple[tuple[int, ...], bool, np.dtype, int]:
     """(shape, fortran_order, dtype, offset of the data) of an .npy member; ValueError if malformed."""
     version = (data[6], data[7]) if data[:6] == b"\x93NUMPY" and len(data) >= 10 else None
     if version not in _HEADER_LEN:
@@ -103,7 +103,7 @@ def _npy(key: str, name: str, data: bytes, rows: int | None) -> np.ndarray:
     pickle, nothing allocated before the header's claim is checked against the member's size)."""
     want, cols = ARRAYS[name]
     try:
-        shape, fortran, dtype, offset = _npy_header(data)
+        shape, fortran, dtype, offset = npy_header(data)
     except (ValueError, SyntaxError, struct.error, UnicodeDecodeError) as e:
         raise SampleError(f"{key}: {name}.npy: bad header ({e})") from None
     if dtype.hasobject or dtype != np.dtype(want):

@@ -149,28 +149,37 @@ class TrainConf:
 
 
 ESTIMATORS = ("opencv-usac", "opencv-ransac", "poselib")  # model/pose.py implements them
+PRECISIONS = ("float64", "float32")  # the dtype pixels are normalised in (K⁻¹x) before the estimator
+PX_UNITS = ("input", "original")  # whose pixels a pixel threshold counts
 
 
 @dataclass(frozen=True)
 class PoseConf:
     """The robust relative-pose estimator (model/pose.py) and its threshold rule. A --protocol
-    (pipelines/benchmarks) sets all of these as the reference code of a benchmark does."""
+    (pipelines/benchmarks) sets all of these as the reference code of a benchmark does; without one,
+    `eval` and `ablate` run dcorr's own default (MAGSAC++ at 1e-3, 10 000 iterations)."""
 
     estimator: str = field(default="opencv-usac", metadata={"flag": "estimator", "choices": ESTIMATORS, "help":
                            "opencv-usac (MAGSAC++) | opencv-ransac (the reference protocols') | poselib "
-                           "(LO-RANSAC, pip install 'dcorr[poselib]')"})
-    threshold: float = field(default=1e-3, metadata={"flag": "pose-th", "min": 1e-12, "help":
+                           "(LO-RANSAC; pip install 'dcorr[poselib]')"})
+    threshold: float = field(default=1e-3, metadata={"flag": "pose-th", "min": 1e-12, "max": 1.0, "help":
                              "inlier threshold in normalised units (CLNet / OANet 1e-3)"})
-    threshold_px: float | None = field(default=None, metadata={"flag": "pose-px", "min": 1e-9, "help":
-                                       "inlier threshold in pixels ÷ the pair's mean focal (SuperGlue 1, LoFTR "
-                                       "0.5); overrides --pose-th"})
+    threshold_px: float | None = field(default=None, metadata={"flag": "pose-px", "min": 1e-9, "max": 1e4, "help":
+                                       "inlier threshold in pixels of the protocol's image ÷ its focal (SuperGlue "
+                                       "1, LoFTR 0.5); overrides --pose-th"})
+    max_iters: int = field(default=10000, metadata={"flag": "pose-iters", "min": 0, "max": 10_000_000, "help":
+                           "OpenCV estimators: RANSAC iterations (0 = not passed: OpenCV's default 1 000, as "
+                           "every reference protocol runs it)"})
     prob: float = 0.99999  # OpenCV estimators (PoseLib runs with its own defaults, as glue-factory does)
     distance: float = 50.0  # recoverPose's triangulation cut-off in baselines (OpenCV's default; see pose.py)
-    max_iters: int = 10000  # OpenCV USAC
-    focal_rule: str = "mean"  # px → normalised: "mean" of fx, fy of both images (PoseLib) | "fx0fy1" (SuperGlue)
+    focal_rule: str = "mean"  # px → normalised: "mean" of fx, fy of both images | "fx0fy1" (SuperGlue, LoFTR)
+    precision: str = "float64"  # normalisation dtype: float64 (SuperGlue, OANet) | float32 (LoFTR's K, keypoints)
+    px_units: str = "input"  # "input": the protocol's resized image (SuperGlue, glue-factory) | "original" (LoFTR)
+    error_rule: str = "angle"  # "angle": SuperGlue's / LoFTR's arccos formulas | "quaternion": OANet's evaluate_R_t
 
     def threshold_for(self, focals=None) -> float:
-        """The normalised threshold of a pair with focal lengths (fx0, fy0, fx1, fy1) in pixels."""
+        """The normalised threshold of a pair with focal lengths (fx0, fy0, fx1, fy1) in the
+        threshold's pixels (OpenCV estimators; PoseLib scales a pixel threshold itself)."""
         if self.threshold_px is None or focals is None:
             return self.threshold
         fx0, fy0, fx1, fy1 = (float(f) for f in focals)
@@ -196,4 +205,4 @@ class EvalConf:
 
 
 __all__ = ["CorrMAEConf", "DECODER_ATTN", "ENDPOINTS", "ESS_LOSSES", "ESTIMATORS", "EvalConf", "INTERACTIONS",
-           "LoaderConf", "PRETRAIN_ON", "PoseConf", "PrunerConf", "TrainConf", "mix_ratio"]
+           "LoaderConf", "PRECISIONS", "PRETRAIN_ON", "PX_UNITS", "PoseConf", "PrunerConf", "TrainConf", "mix_ratio"]

@@ -26,7 +26,7 @@ from .conf import EvalConf, LoaderConf
 from .data import make_pipeline
 from . import pose
 from .conf import PoseConf
-from .metrics import average_precision, pose_error, precision_recall_f1, summarise
+from .metrics import average_precision, precision_recall_f1, summarise
 from .pruner import Pruner
 from .runtime import pick_device
 
@@ -64,15 +64,17 @@ def pair_record(out: dict, batch: dict, i: int, stages: int, th: float, pconf: P
     score = out["score"][i].cpu().numpy()
     xn = batch["corr"][i].numpy().astype(np.float64)
     label = batch["gt_err"][i].numpy() < th
-    R, t = batch["R"][i].double().numpy(), batch["t"][i].double().numpy()
+    R, t = batch["gt_R"][i], batch["gt_t"][i]
     p, r, f = precision_recall_f1(pred, label)
     f_logit = precision_recall_f1(score > stages - 0.5, label)[2]
     pconf = pconf or PoseConf()
     dlt = pose.from_essential(E, xn[pred, :2], xn[pred, 2:], pconf.distance)
-    rob = pose.estimate(xn[pred, :2], xn[pred, 2:], pconf, batch["focals"][i].tolist() if "focals" in batch else None)
-    err_R, err_t = pose.errors(R, t, rob)
+    rob = pose.estimate_pixels(batch["px"][i][pred], batch["K"][i], pconf, batch["scales"][i], batch["sizes"][i])
+    err_R, err_t = pose.errors(R, t, rob, pconf.error_rule)
+    dlt_R, dlt_t = pose.errors(R, t, dlt, pconf.error_rule)
     return {"key": batch["key"][i], "source": batch["source"][i], "ap": average_precision(score, label),
-            "err_dlt": pose_error(R, t, dlt), "fail_dlt": dlt.failure,
+            "err_dlt": max(dlt_R, dlt_t), "err_dlt_R": dlt_R, "err_dlt_t": dlt_t, "fail_dlt": dlt.failure,
+            "n_putative": len(pred),
             "err_ransac": max(err_R, err_t), "fail_ransac": rob.failure, "err_R": err_R, "err_t": err_t,
             "n_pred": int(pred.sum()), "n_pose_inliers": rob.inliers, "p": p, "r": r, "f": f,
             "f_logit": f_logit, "n_gt_inliers": int(label.sum())}

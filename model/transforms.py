@@ -46,9 +46,22 @@ def sym_epi_rows(x: np.ndarray, E: np.ndarray) -> np.ndarray:
     return sym_epipolar(x[:, :2].astype(np.float64), x[:, 2:].astype(np.float64), E)
 
 
-def focals(meta: dict) -> list[float]:
-    """(fx0, fy0, fx1, fy1) in pixels: what a pixel threshold is divided by (`PoseConf.threshold_for`)."""
-    return [float(f["K"][i][i]) for f in meta["frames"] for i in (0, 1)]
+def frame_scales(meta: dict) -> list[tuple[float, float]]:
+    """Per frame (sx, sy): the matching image's pixels per original pixel, as `datagen.frames` resized
+    it (round(w·s) × round(h·s)) and as SuperGlue's scale_intrinsics scales K: what a protocol's pixel
+    threshold counts in (`pose.estimate_pixels`)."""
+    out = []
+    for f in meta["frames"]:
+        (w, h), s = f["size"], float(f.get("scale") or 1.0)
+        out.append((max(1, round(w * s)) / w, max(1, round(h * s)) / h) if s != 1.0 else (1.0, 1.0))
+    return out
+
+
+def pose_inputs(meta: dict) -> dict:
+    """What `pose.estimate_pixels` needs besides the matches: K (2, 3, 3) float64 of the original
+    images, their (w, h) and the matching scales."""
+    return {"K": np.asarray([f["K"] for f in meta["frames"]], np.float64), "scales": frame_scales(meta),
+            "sizes": [tuple(f["size"]) for f in meta["frames"]]}
 
 
 AUG_SHIFT = 0.2  # --augment S: shift ±AUG_SHIFT·S (normalised units), rotation ±180·S°, scale 2^±S/2
@@ -157,6 +170,7 @@ class Transform:
         err = s["gt_err"].astype(np.float32)
         n_have, n = len(x), self.conf.num_corr
         rng = self._rng(s["__key__"])
+        idx = None
         if n == 0:
             pass  # evaluation on the stored putative set
         elif n_have >= n:
@@ -167,9 +181,23 @@ class Transform:
             pad = (lo + (hi - lo) * rng.random((n - n_have, 4))).astype(np.float32)
             x = np.concatenate([x, pad])
             err = np.concatenate([err, sym_epi_rows(pad, E).astype(np.float32)])
-        return {"corr": torch.from_numpy(x), "gt_err": torch.from_numpy(err),
-                "R": torch.from_numpy(R.astype(np.float32)), "t": torch.from_numpy(t.astype(np.float32)),
-                "E": torch.from_numpy(E.astype(np.float32)),
-                "virt": torch.from_numpy(virtual_correspondences(E, self.conf.virtual)),
-                "focals": torch.tensor(focals(meta), dtype=torch.float64),
-                "key": s["__key__"], "source": meta["source"], "url": s.get("__url__") or ""}
+        out = {"corr": torch.from_numpy(x), "gt_err": torch.from_numpy(err),
+               "R": torch.from_numpy(R.astype(np.float32)), "t": torch.from_numpy(t.astype(np.float32)),
+               "E": torch.from_numpy(E.astype(np.float32)),
+               "virt": torch.from_numpy(virtual_correspondences(E, self.conf.virtual)),
+               "key": s["__key__"], "source": meta["source"], "url": s.get("__url__") or ""}
+        if self.conf.mode == "eval":  # the estimator's inputs as the protocols take them: pixels, K, GT in float64
+            out.update(px=self._pixels(s["corr"], x, idx, meta), gt_R=R, gt_t=t, **pose_inputs(meta))
+        return out
+
+    @staticmethod
+    def _pixels(corr: np.ndarray, x: np.ndarray, idx: np.ndarray | None, meta: dict) -> np.ndarray:
+        """(N, 4) float32 original pixels of the N evaluated rows: the stored ones, and for padding
+        rows their normalised coordinates taken back through K."""
+        px = corr if idx is None else corr[idx]
+        if len(px) == len(x):
+            return px
+        K = [np.asarray(f["K"], np.float64) for f in meta["frames"]]
+        pad = x[len(px):].astype(np.float64)
+        back = np.c_[pad[:, :2] * K[0][[0, 1], [0, 1]] + K[0][:2, 2], pad[:, 2:] * K[1][[0, 1], [0, 1]] + K[1][:2, 2]]
+        return np.concatenate([px, back.astype(np.float32)])

@@ -12,7 +12,7 @@ import numpy as np
 
 from dcorr.model.metrics import oanet_map, pose_auc
 
-from .benchmarks import Protocol
+from .benchmarks import Protocol, threshold_text
 
 
 def _mean(vals) -> float | None:
@@ -41,25 +41,23 @@ def summarise(name: str, pairs: list[dict]) -> dict:
 
 
 def table(doc: dict) -> str:
-    """The table as the papers print it (AUC first, or mAP first under the OANet protocol)."""
+    """The table as the papers print it (AUC first, or mAP first under the OANet protocol); N is the
+    putatives per pair a row's estimator or pruner chose from, matches what it kept."""
     first = ("map", "mAP") if doc["table"] == "map" else ("auc", "AUC")
     second = ("auc", "AUC") if first[0] == "map" else ("map", "mAP")
     head = (f"| method | pairs | failures | {first[1]}@5° | {first[1]}@10° | {first[1]}@20° | {second[1]}@5° "
-            f"| {second[1]}@20° | P | R | matches |")
-    lines = [f"protocol {doc['protocol']} · estimator {doc['pose']['estimator']} · threshold {doc['threshold']} · "
-             f"matcher input long side {doc['resize'] or 'original'}", "", head, "|---|" + "---:|" * 10]
+            f"| {second[1]}@20° | P | R | N | matches |")
+    pose = doc["pose"]
+    iters = "" if pose["estimator"] == "poselib" else f" · iterations {pose['max_iters'] or 'OpenCV default (1000)'}"
+    lines = [f"protocol {doc['protocol']} · estimator {pose['estimator']} · threshold {doc['threshold']}{iters} · "
+             f"matcher input long side {doc['resize'] or 'original'}", "", head, "|---|" + "---:|" * 11]
     for r in doc["rows"]:
         pr = [("–" if r[k] is None else f"{100 * r[k]:.1f}") for k in ("precision", "recall")]
         lines.append(f"| {r['row']} | {r['pairs']} | {r['failures']} | {r[first[0] + '5']:.2f} "
                      f"| {r[first[0] + '10']:.2f} | {r[first[0] + '20']:.2f} | {r[second[0] + '5']:.2f} "
-                     f"| {r[second[0] + '20']:.2f} | {pr[0]} | {pr[1]} | {r['matches_per_pair'] or 0:.0f} |")
+                     f"| {r[second[0] + '20']:.2f} | {pr[0]} | {pr[1]} | {r['putatives_per_pair'] or 0:.0f} "
+                     f"| {r['matches_per_pair'] or 0:.0f} |")
     return "\n".join(lines)
-
-
-def _threshold(proto: Protocol) -> str:
-    p = proto.pose
-    return f"{p.threshold_px:g} px ÷ focal ({p.focal_rule})" if p.threshold_px is not None else f"{p.threshold:g} " \
-        "normalised"
 
 
 def write_outputs(out: Path, per_row: dict[str, list[dict]], proto: Protocol, resize: int, source: str) -> dict:
@@ -70,7 +68,7 @@ def write_outputs(out: Path, per_row: dict[str, list[dict]], proto: Protocol, re
 
     doc = {"protocol": proto.name, "reference": proto.reference, "table": proto.table, "source": source,
            "resize": resize, "pose": asdict(proto.pose), "estimator": proto.pose.estimator,
-           "threshold": _threshold(proto), "rows": [summarise(name, pairs) for name, pairs in per_row.items()]}
+           "threshold": threshold_text(proto.pose), "rows": [summarise(name, pairs) for name, pairs in per_row.items()]}
     write_json(out / "benchmark.json", doc)
     flat = [{"row": name, **p} for name, pairs in per_row.items() for p in pairs]
     tmp = out / ".per_pair.parquet.tmp"

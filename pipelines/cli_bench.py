@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import inspect
 import json
+from dataclasses import replace
 from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
 
+from dcorr.datagen.conf import MAX_LONG_SIDE
 from dcorr.model.conf import PoseConf
 
 from .app import app, local_out_path
@@ -16,12 +18,20 @@ from .benchmarks import NAMES
 from .options import collect, typer_parameter
 
 POSE_OPTIONS = collect(PoseConf)
+MAX_NUM_CORR = 100_000  # --num-corr: far above any stored set (the build's --num-corr caps it at 2000 by default)
 P = inspect.Parameter
 
 
 def pose_given(kw: dict) -> dict:
-    """The estimator options given on the command line, by PoseConf field (None: the protocol's)."""
-    return {o.path[-1]: kw.pop(o.key) for o in POSE_OPTIONS if o.key in kw}
+    """The estimator options given on the command line, each checked as every option is (finite, in
+    range), by PoseConf field (None: the protocol's)."""
+    from .options import check
+
+    given = {}
+    for o in POSE_OPTIONS:
+        v = kw.pop(o.key, None)
+        given[o.path[-1]] = None if v is None else check(o, v)
+    return given
 
 
 def benchmark(**kw):
@@ -31,11 +41,18 @@ def benchmark(**kw):
     from .benchmark_report import table
     from .benchmarks import protocol
 
-    rows = rows_from(kw.pop("matcher") or [], kw.pop("filter"), kw.pop("checkpoint") or [], kw.pop("putatives"))
+    from dcorr.manifests.reader import is_dataset
+
+    source = kw.pop("source")
+    proto = protocol(kw.pop("protocol"))
+    rows = rows_from(kw.pop("matcher") or [], kw.pop("filter"), kw.pop("checkpoint") or [], kw.pop("putatives"),
+                     dataset=is_dataset(source))
     given = pose_given(kw)
-    doc = run(kw.pop("source"), rows, protocol(kw.pop("protocol")), kw.pop("out"), given, resize=kw.pop("resize"),
-              seed=kw.pop("seed"), workers=kw.pop("workers"), device=kw.pop("device"), num_corr=kw.pop("num_corr"),
-              quiet=kw.pop("quiet"))
+    upscale = kw.pop("upscale")
+    if upscale is not None:
+        proto = replace(proto, upscale=upscale)
+    doc = run(source, rows, proto, kw.pop("out"), given, resize=kw.pop("resize"), seed=kw.pop("seed"),
+              workers=kw.pop("workers"), device=kw.pop("device"), num_corr=kw.pop("num_corr"), quiet=kw.pop("quiet"))
     if kw.pop("as_json"):
         typer.echo(json.dumps(doc, indent=2))
         return
@@ -61,10 +78,12 @@ def _signature() -> inspect.Signature:
                                                     "matcher input size, AUC or mAP first")], "superglue"),
         opt("out", Annotated[Path, typer.Option(parser=local_out_path, help="benchmark folder (builds under DIR/data "
                                                 "are reused)")]),
-        opt("resize", Annotated[Optional[int], typer.Option(min=0, help="matcher input long side (px; 0 = "
-                                                            "original; default: the protocol's)")], None),
-        opt("num_corr", Annotated[Optional[int], typer.Option(min=8, help="pruner rows: N putatives (default: "
-                                                              "the checkpoint's training N)")], None),
+        opt("resize", Annotated[Optional[int], typer.Option(min=0, max=MAX_LONG_SIDE, help="matcher input long "
+                                                            "side (px; 0 = original; default: the protocol's)")], None),
+        opt("upscale", Annotated[Optional[bool], typer.Option("--upscale/--no-upscale", help="enlarge images smaller "
+                                                              "than --resize (default: the protocol's)")], None),
+        opt("num_corr", Annotated[int, typer.Option(min=0, max=MAX_NUM_CORR, help="pruner rows: N putatives per pair "
+                                                    "(0: every one, as OANet, CLNet and the paper prune)")], 0),
         opt("seed", Annotated[int, typer.Option(min=0)], 0),
         opt("workers", Annotated[Optional[int], typer.Option(min=1, help="build processes")], None),
         opt("device", Annotated[str, typer.Option(help="auto | cpu | cuda[:N]")], "auto"),

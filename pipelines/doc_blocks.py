@@ -15,7 +15,7 @@ def blocks() -> dict[str, str]:
 
     from .cli import BUILD_OPTIONS, EXEC_OPTIONS
     from .cli_bench import POSE_OPTIONS
-    from .benchmarks import protocols_table
+    from .benchmarks import protocols_details, protocols_table
     from .cli_train import ablation_train_options
     from .conf import AblateConf
     from .options import collect, table
@@ -28,7 +28,8 @@ def blocks() -> dict[str, str]:
             "pretrain-options": table(options("pretrain")), "finetune-options": table(options("finetune")),
             "eval-options": table(options("eval")), "pose-options": table(POSE_OPTIONS),
             "ablate-options": table(own) + "\n" + "\n".join(table(both).splitlines()[2:]),
-            "manifest-schema": schema_table(), "protocols": protocols_table()}
+            "manifest-schema": schema_table(), "protocols": protocols_table(),
+            "protocol-details": protocols_details()}
 
 
 def body(text: str, name: str) -> str | None:

@@ -205,7 +205,9 @@ def typer_parameter(opt: Option, default=inspect.Parameter.empty, help_suffix: s
     """A keyword parameter carrying a Typer option for `opt` (for a generated command signature)."""
     import typer
 
-    kw: dict = {"help": opt.help + help_suffix}
+    from rich.markup import escape
+
+    kw: dict = {"help": escape(opt.help + help_suffix)}  # Rich would eat `[poselib]` as a style tag
     if opt.kind in ("int", "float") and opt.min is not None:
         kw["min"] = opt.min
     if opt.kind in ("int", "float") and opt.max is not None:

@@ -138,9 +138,13 @@ def _objects(items: list) -> np.ndarray:
     return a
 
 
-def test_a_megadepth_scene_info_npz_imports_without_unpickling(tmp_path):
+@pytest.mark.parametrize("layout", ["pickle", "npz"])
+def test_a_megadepth_scene_info_npz_imports_without_unpickling(tmp_path, layout):
     """LoFTR's scene-info layout (object arrays: image paths with None, K, world-to-camera poses,
-    pair_infos ((i, j), overlap, central matches)) → posed JSON with its pairs; T_0to1 = T_j T_i⁻¹."""
+    pair_infos ((i, j), overlap, central matches)) → posed JSON with its pairs; T_0to1 = T_j T_i⁻¹.
+    `pickle`: the byte layout of LoFTR's real files (assets/megadepth_test_1500_scene_info/*.npz are
+    protocol-4 pickles of a dict, first bytes 80 04, pair_infos a list of (int64 array, float64,
+    array) tuples), which the old reader refused as "not an .npz"; `npz`: numpy's zip layout."""
     from dcorr.datagen.sources import synthetic
 
     sc = synthetic.scene(SCENE)
@@ -159,11 +163,20 @@ def test_a_megadepth_scene_info_npz_imports_without_unpickling(tmp_path):
     names.append(None)
     Ks.append(None)
     poses.append(None)
-    pair_infos = _objects([((0, 1), 0.6, np.zeros((4, 2))), ((1, 3), 0.35, np.zeros((2, 2))),
-                           ((2, 3), 0.5, np.zeros((0, 2)))])
     npz = tmp_path / "0015_0.1_0.3.npz"
-    np.savez(npz, image_paths=_objects(names), depth_paths=_objects([None] * 5), intrinsics=_objects(Ks),
-             poses=_objects(poses), pair_infos=pair_infos)
+    info = {"image_paths": _objects(names), "depth_paths": _objects([None] * 5), "intrinsics": _objects(Ks),
+            "poses": _objects(poses)}
+    if layout == "pickle":
+        import pickle
+
+        info["pair_infos"] = [(np.array([i, j]), np.float64(o), np.array([873.151, 502.523, 824.958, 573.615]))
+                              for (i, j), o in (((0, 1), 0.6), ((1, 3), 0.35), ((2, 3), 0.5))]
+        npz.write_bytes(pickle.dumps(info, protocol=4))
+        assert npz.read_bytes()[:2] == b"\x80\x04"
+    else:
+        info["pair_infos"] = _objects([((0, 1), 0.6, np.zeros((4, 2))), ((1, 3), 0.35, np.zeros((2, 2))),
+                                       ((2, 3), 0.5, np.zeros((0, 2)))])
+        np.savez(npz, **info)
     out = tmp_path / "md.json"
     p = dcorr("import", "megadepth-npz", str(npz), "--root", str(root), "--out", str(out))
     assert json.loads(p.stdout.split(": ", 1)[1]) == {"pairs": 3, "frames": 4, "with_depth": 0}

@@ -68,9 +68,23 @@ def test_an_opencv_exception_is_a_failure_with_its_message_and_usac_scores_the_p
     assert list(s["failure_reasons"]["ransac"].values()) == [3]
 
 
-def test_the_candidate_with_most_cheirality_inliers_wins_and_none_is_a_failure():
+def reference_candidates(E, x1, x2, mask):
+    """SuperGlue's / LoFTR's loop (models/utils.py estimate_pose), as written there: one mask array
+    passed to every recoverPose, which narrows it in place; the most inliers wins."""
+    best_num_inliers, ret = 0, None
+    for _E in np.split(E, len(E) / 3):
+        n, R, t, _ = cv2.recoverPose(_E, x1, x2, np.eye(3), 1e9, mask=mask)
+        if n > best_num_inliers:
+            best_num_inliers, ret = n, (R, t[:, 0])
+    return best_num_inliers, ret
+
+
+def test_candidates_are_resolved_with_the_references_one_narrowing_mask():
     """Two E candidates stacked as the five-point solver returns them: a wrong one first, the true one
-    second. The old code took E[:3] (the wrong one); the reference keeps the most recoverPose inliers."""
+    second. The references pass one mask array to every recoverPose; the first call narrows it to the
+    wrong candidate's 100 cheirality inliers, so the true candidate counts 100 too and the first one
+    stays (a fresh mask per candidate, dcorr's old call, picked the true one). dcorr now does what
+    the references do, candidate for candidate; no candidate with a point in front is a failure."""
     x1, x2, R, t = scene(2, noise=0)
     E_true = skew(t) @ R
     R_w = cv2.Rodrigues(np.array([-1.16, -0.11, -0.62]))[0]
@@ -78,9 +92,15 @@ def test_the_candidate_with_most_cheirality_inliers_wins_and_none_is_a_failure()
     stack = np.vstack([E_wrong / np.linalg.norm(E_wrong), E_true / np.linalg.norm(E_true)])
     n_wrong = cv2.recoverPose(stack[:3], x1, x2, np.eye(3), distanceThresh=50.0)[0]
     n_true = cv2.recoverPose(stack[3:], x1, x2, np.eye(3), distanceThresh=50.0)[0]
-    assert n_true == len(x1) > 1.5 * n_wrong  # the hand case: the second candidate is the better one
+    assert n_true == len(x1) == 200 and n_wrong == 100  # the hand case
+    n_ref, (R_ref, t_ref) = reference_candidates(stack, x1, x2, np.ones((len(x1), 1), np.uint8))
     best = pose.best_candidate(stack, x1, x2, None)
-    assert best.ok and best.inliers == n_true and pose_error(R, t, best) < 1e-6
+    assert best.ok and best.inliers == n_ref == 100
+    np.testing.assert_array_equal(best.R, R_ref)
+    np.testing.assert_array_equal(best.t, t_ref)
+    assert pose_error(R, t, best) > 30  # the references' result here is the wrong candidate
+    true_first = pose.best_candidate(stack[[3, 4, 5, 0, 1, 2]], x1, x2, None)
+    assert true_first.inliers == 200 and pose_error(R, t, true_first) < 1e-6
     none = pose.best_candidate(stack, x1, x2, None, distance=1e-3)  # every point beyond the cut-off
     assert not none.ok and "in front of both cameras" in none.failure
 

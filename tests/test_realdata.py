@@ -215,41 +215,36 @@ def test_image_folder_intrinsics_are_picked_up(shared_data, tmp_path):
     assert np.allclose(s["meta"]["frames"][0]["K"], K) and np.allclose(s["meta"]["frames"][1]["K"], K)
 
 
-def test_ransac_exceptions_on_real_pairs_are_counted_failures_and_usac_scores_them(shared_data, tmp_path):
-    """The pinned OpenCV's cv2.RANSAC raised `solvePoly: Assertion coeffs[n] > DBL_EPSILON` on most
-    real indoor pairs (SIFT ratio matches, normalised points, 1e-3); metrics.py made each an
-    uncounted inf. Every exception is now a failure naming OpenCV's message, counted by summarise,
-    and MAGSAC++ scores the same pairs. The count below is independent truth: the same call made
-    directly on cv2."""
+def test_opencv_ransac_solves_every_real_pair_under_the_reference_call(shared_data, tmp_path):
+    """OpenCV 5.1's five-point RANSAC raises `solvePoly: Assertion … > DBL_EPSILON` on most of these
+    real stereo pairs (SIFT ratio matches, SuperGlue's call: K-normalised float64, 1 px, prob 0.99999,
+    OpenCV's 1 000 iterations); 5.0, 4.x and 3.4 raise on none. pyproject excludes 5.1.*, so under
+    the installed OpenCV every pair is estimated, by the direct cv2 call (independent truth) and by
+    dcorr's superglue protocol alike. This test fails on OpenCV 5.1.0 (measured: 1 of 13 raises)."""
     import cv2
     import numpy as np
 
-    from dcorr.manifests.geometry import network_coords
     from dcorr.model import pose
-    from dcorr.model.conf import PoseConf
-    from dcorr.model.metrics import summarise
+    from dcorr.model.transforms import pose_inputs
+    from dcorr.pipelines.benchmarks import protocol
 
     posed = tmp_path / "rig.json"
     dcorr("import", "stereo", str(shared_data / "stereo_chessboard" / "gt.json"), "--out", str(posed))
     out, _ = build(tmp_path, posed, extra=["--matcher", "sift-ratio"])
-    raised = failed = usac_ok = 0
-    records = []
-    for s in read_samples(out).values():
-        x = network_coords(s["corr"], s["meta"]).astype(np.float64)
-        cv2.setRNGSeed(7)  # RANSAC's samples from OpenCV's global RNG: the same draws for both calls
+    raised, failures, n = [], [], 0
+    for key, s in sorted(read_samples(out).items()):
+        inp = pose_inputs(s["meta"])
+        p0, p1, K0, K1 = pose.protocol_frames(s["corr"], inp["K"], inp["scales"], protocol("superglue").pose)
+        x0, x1 = pose.normalise(p0, K0, np.float64), pose.normalise(p1, K1, np.float64)
+        th = 1.0 / np.mean([K0[0, 0], K1[1, 1], K0[0, 0], K1[1, 1]])
         try:
-            cv2.findEssentialMat(x[:, :2], x[:, 2:], np.eye(3), method=cv2.RANSAC, prob=0.99999, threshold=1e-3,
-                                 maxIters=10000)
+            cv2.findEssentialMat(x0, x1, np.eye(3), threshold=th, prob=0.99999, method=cv2.RANSAC)
         except cv2.error:
-            raised += 1
-        cv2.setRNGSeed(7)
-        est = pose.estimate(x[:, :2], x[:, 2:], PoseConf(estimator="opencv-ransac"))
-        failed += bool(est.failure and est.failure.startswith("opencv:"))
-        usac = pose.estimate(x[:, :2], x[:, 2:], PoseConf())
-        usac_ok += usac.ok
-        records.append({"err_dlt": 0.0, "err_ransac": float("inf") if not est.ok else 1.0, "fail_dlt": None,
-                        "fail_ransac": est.failure, "p": 1, "r": 1, "f": 1, "ap": 1.0})
-    print(f"cv2.RANSAC raised on {raised} of {len(records)} real pairs; MAGSAC++ estimated {usac_ok}")
-    assert failed == raised  # every exception is a failure with OpenCV's message, no other path
-    assert usac_ok == len(records)
-    assert summarise(records)["failures_ransac"] >= raised
+            raised.append(key)
+        est = pose.estimate_pixels(s["corr"], inp["K"], protocol("superglue").pose, inp["scales"], inp["sizes"])
+        if est.failure and est.failure.startswith("opencv:"):
+            failures.append(key)
+        n += 1
+    print(f"OpenCV {cv2.__version__}: cv2.RANSAC raised on {len(raised)} of {n} real pairs")
+    assert n == 13
+    assert raised == [] and failures == [], f"OpenCV {cv2.__version__} raised on {raised}"

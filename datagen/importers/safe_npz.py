@@ -1,14 +1,28 @@
-"""Read a `.npz` whose members include object arrays (LoFTR's MegaDepth-1500 scene-info files) without
-unpickling: numpy stores an object array as a pickle, and `np.load(allow_pickle=True)` would run
-whatever that pickle names. Here the pickle's opcodes are interpreted by a small stack machine that
-knows only data — tuples, lists, dicts, str, bytes, numbers, None, bools — and the three numpy
-constructors an array's pickle uses (`_reconstruct`, `dtype`, `scalar`), rebuilt from their
-arguments without calling anything the file names. Any other global or opcode is refused with one
-line. Plain numeric members are read with `np.load(allow_pickle=False)`.
+"""Read LoFTR's MegaDepth-1500 scene-info files without running anything they name.
+
+The real files (`assets/megadepth_test_1500_scene_info/*.npz`) are not zip archives but raw
+protocol-4 pickles of a dict of numpy object arrays (first bytes 80 04), which `np.load(...,
+allow_pickle=True)` falls back to unpickling; numpy's own `.npz` (a zip of `.npy` members, object
+members holding a pickle after their header) is read too. Either way a pickle goes through the
+Python docs' "restricting globals" pattern, with limits:
+
+- before unpickling, every opcode is listed (`pickletools.genops`, which reads lengths without
+  allocating them): only data opcodes are allowed (no INST / OBJ / NEWOBJ / persistent ids / buffers),
+  at most MAX_OPS of them, every length inside the file;
+- `find_class` resolves only numpy's array and dtype reconstructors, each behind a check:
+  `_reconstruct` only of a plain ndarray and of at most one element (its BUILD state then has to
+  carry the data, which numpy checks against the header), `dtype` only of a type string, `scalar`
+  only of bytes of the dtype's size; `ndarray` is a token that cannot be called;
+- the file is at most MAX_FILE bytes, a zip's members together at most MAX_FILE decompressed, and
+  a numeric member's header must claim exactly the bytes it holds.
+
+Shared references stay shared (the unpickler's memo): a small file cannot expand into a large tree.
+Every error is one line (NpzError).
 """
 from __future__ import annotations
 
 import io
+import pickle
 import pickletools
 import zipfile
 
@@ -16,217 +30,130 @@ import numpy as np
 
 from dcorr.manifests.errors import DcorrError
 
-ALLOWED = {("numpy.core.multiarray", "_reconstruct"): "reconstruct", ("numpy._core.multiarray", "_reconstruct"):
-           "reconstruct", ("numpy", "ndarray"): "ndarray", ("numpy", "dtype"): "dtype",
-           ("numpy.core.multiarray", "scalar"): "scalar", ("numpy._core.multiarray", "scalar"): "scalar"}
-MAX_MEMBER = 256 << 20
+MAX_FILE = 256 << 20  # a scene-info file is ~0.3 MB
+MAX_OPS = 4_000_000  # opcodes (≈ objects) of one pickle; the real files have ~60 000
+DATA_OPS = frozenset({
+    "PROTO", "FRAME", "STOP", "MARK", "POP", "POP_MARK", "DUP", "MEMOIZE", "PUT", "BINPUT", "LONG_BINPUT", "GET",
+    "BINGET", "LONG_BINGET", "NONE", "NEWTRUE", "NEWFALSE", "INT", "BININT", "BININT1", "BININT2", "LONG", "LONG1",
+    "LONG4", "FLOAT", "BINFLOAT", "STRING", "BINSTRING", "SHORT_BINSTRING", "BINBYTES", "SHORT_BINBYTES", "BINBYTES8",
+    "UNICODE", "BINUNICODE", "SHORT_BINUNICODE", "BINUNICODE8", "EMPTY_TUPLE", "TUPLE", "TUPLE1", "TUPLE2", "TUPLE3",
+    "EMPTY_LIST", "LIST", "APPEND", "APPENDS", "EMPTY_DICT", "DICT", "SETITEM", "SETITEMS", "GLOBAL", "STACK_GLOBAL",
+    "REDUCE", "BUILD"})
 
 
 class NpzError(DcorrError):
     pass
 
 
-class _Mark:
-    pass
+_NDARRAY = object()  # what `numpy.ndarray` resolves to: an argument of `_reconstruct`, never a callable
+_REAL_RECONSTRUCT = np.empty(0).__reduce__()[0]  # numpy's own _reconstruct, wherever this numpy keeps it
 
 
-class _Partial:
-    """An array or dtype being rebuilt: REDUCE made it, BUILD gives its state."""
-
-    def __init__(self, kind: str, args: tuple):
-        self.kind, self.args, self.value = kind, args, None
-
-
-def _dtype(args: tuple, state=None) -> np.dtype:
-    dt = np.dtype(str(args[0]))
-    if state is not None and len(state) > 1 and state[1] in ("<", ">") and dt.itemsize > 1:
-        dt = dt.newbyteorder(state[1])
-    return dt
+def _reconstruct(subtype, shape, dtype):
+    if subtype is not _NDARRAY or not isinstance(dtype, (bytes, str)) or not isinstance(shape, tuple):
+        raise NpzError("refused pickle: _reconstruct of something other than a plain ndarray")
+    if any(not isinstance(s, int) or s < 0 for s in shape) or int(np.prod(shape, dtype=np.int64)) > 1:
+        raise NpzError(f"refused pickle: _reconstruct with shape {shape!r} (numpy writes (0,))")
+    return _REAL_RECONSTRUCT(np.ndarray, shape, dtype)
 
 
-def _array(state: tuple) -> np.ndarray:
-    _, shape, dt, fortran, data = state
-    dt = dt.value if isinstance(dt, _Partial) else dt
-    if dt.hasobject:
-        out = np.empty(len(data), dtype=object)
-        out[:] = [_final(x) for x in data]
-        return out.reshape(shape, order="F" if fortran else "C")
-    return np.frombuffer(bytes(data), dtype=dt).reshape(shape, order="F" if fortran else "C").copy()
+def _dtype(spec, align=False, copy=False):
+    if not isinstance(spec, str) or len(spec) > 16:
+        raise NpzError(f"refused pickle: dtype({spec!r:.40})")
+    return np.dtype(spec, align=bool(align), copy=bool(copy))
 
 
-def _final(v):
-    if isinstance(v, _Partial):
-        return v.value
-    if isinstance(v, tuple):
-        return tuple(_final(x) for x in v)
-    if isinstance(v, list):
-        return [_final(x) for x in v]
-    return v
+def _scalar(dtype, data=None):
+    if not isinstance(dtype, np.dtype) or dtype.hasobject or not isinstance(data, bytes) or len(data) != dtype.itemsize:
+        raise NpzError("refused pickle: a numpy scalar that is not its dtype's bytes")
+    return np.frombuffer(data, dtype)[0]
 
 
-def _reduce(fn, args):
-    if fn == "dtype":
-        p = _Partial("dtype", args)
-        p.value = _dtype(args)
-        return p
-    if fn == "reconstruct":
-        return _Partial("array", args)
-    if fn == "scalar":
-        dt = args[0].value if isinstance(args[0], _Partial) else args[0]
-        return np.frombuffer(bytes(args[1]), dtype=dt)[0].item()
-    raise NpzError(f"refused pickle call {fn!r}")
+ALLOWED = {"_reconstruct": _reconstruct, "dtype": _dtype, "scalar": _scalar, "ndarray": _NDARRAY}
+MODULES = ("numpy", "numpy.core.multiarray", "numpy._core.multiarray")
 
 
-def _build(obj, state):
-    if isinstance(obj, _Partial) and obj.kind == "dtype":
-        obj.value = _dtype(obj.args, state)
-    elif isinstance(obj, _Partial) and obj.kind == "array":
-        obj.value = _array(state)
-    else:
-        raise NpzError("refused BUILD on a non-numpy object")
-    return obj
+class _Restricted(pickle.Unpickler):
+    def find_class(self, module, name):
+        if module in MODULES and name in ALLOWED:
+            return ALLOWED[name]
+        raise NpzError(f"refused pickle global {module}.{name} (only numpy arrays and plain data are read)")
 
 
-_CONST = {"NONE": None, "NEWTRUE": True, "NEWFALSE": False, "EMPTY_TUPLE": (), "EMPTY_LIST": None,
-          "EMPTY_DICT": None}
-_SKIP = {"PROTO", "FRAME", "MEMOIZE", "BINPUT", "LONG_BINPUT", "PUT", "STOP"}
-_PUSH_ARG = {"BININT", "BININT1", "BININT2", "LONG1", "LONG4", "BINFLOAT", "SHORT_BINUNICODE", "BINUNICODE",
-             "BINUNICODE8", "SHORT_BINBYTES", "BINBYTES", "BINBYTES8", "SHORT_BINSTRING", "BINSTRING", "INT", "LONG"}
-
-
-def _pop_mark(stack: list) -> list:
-    for k in range(len(stack) - 1, -1, -1):
-        if isinstance(stack[k], _Mark):
-            items = stack[k + 1:]
-            del stack[k:]
-            return items
-    raise NpzError("malformed pickle (no MARK)")
-
-
-def _push(name, arg, stack, memo):
-    stack.append(arg.encode("latin-1") if name in ("SHORT_BINSTRING", "BINSTRING") else arg)
-
-
-def _const(name, arg, stack, memo):
-    stack.append([] if name == "EMPTY_LIST" else {} if name == "EMPTY_DICT" else _CONST[name])
-
-
-def _mark(name, arg, stack, memo):
-    stack.append(_Mark())
-
-
-def _sequence(name, arg, stack, memo):
-    items = _pop_mark(stack)
-    stack.append(tuple(items) if name == "TUPLE" else list(items))
-
-
-def _tuple_n(name, arg, stack, memo):
-    n = int(name[-1])
-    items = stack[-n:]
-    del stack[-n:]
-    stack.append(tuple(items))
-
-
-def _append(name, arg, stack, memo):
-    items = [stack.pop()] if name == "APPEND" else _pop_mark(stack)
-    stack[-1].extend(items)
-
-
-def _setitems(name, arg, stack, memo):
-    items = stack[-2:] if name == "SETITEM" else _pop_mark(stack)
-    if name == "SETITEM":
-        del stack[-2:]
-    stack[-1].update(zip(items[::2], items[1::2], strict=True))
-
-
-def _global(name, arg, stack, memo):
-    mod, attr = arg.split(" ", 1) if name == "GLOBAL" else stack[-2:]
-    if name == "STACK_GLOBAL":
-        del stack[-2:]
-    if (mod, attr) not in ALLOWED:
-        raise NpzError(f"refused pickle global {mod}.{attr} (only numpy arrays and plain data are read)")
-    stack.append(ALLOWED[(mod, attr)])
-
-
-def _reduce_op(name, arg, stack, memo):
-    args = stack.pop()
-    stack.append(_reduce(stack.pop(), args))
-
-
-def _build_op(name, arg, stack, memo):
-    state = stack.pop()
-    stack.append(_build(stack.pop(), state))
-
-
-def _get(name, arg, stack, memo):
-    stack.append(memo[arg])
-
-
-# the opcodes a numpy object array's pickle uses, each rebuilding data only; any other is refused
-OPS = {**dict.fromkeys(_PUSH_ARG, _push), **dict.fromkeys(_CONST, _const), "MARK": _mark,
-       **dict.fromkeys(("TUPLE", "LIST"), _sequence), **dict.fromkeys(("TUPLE1", "TUPLE2", "TUPLE3"), _tuple_n),
-       **dict.fromkeys(("APPEND", "APPENDS"), _append), **dict.fromkeys(("SETITEM", "SETITEMS"), _setitems),
-       **dict.fromkeys(("GLOBAL", "STACK_GLOBAL"), _global), "REDUCE": _reduce_op, "BUILD": _build_op,
-       **dict.fromkeys(("BINGET", "LONG_BINGET", "GET"), _get)}
-
-
-def _step(name: str, arg, stack: list, memo: dict) -> None:
-    if name not in OPS:
-        raise NpzError(f"refused pickle opcode {name}")
-    OPS[name](name, arg, stack, memo)
+def _check_ops(data: bytes) -> None:
+    n = 0
+    try:
+        for op, _, _ in pickletools.genops(data):
+            n += 1
+            if op.name not in DATA_OPS:
+                raise NpzError(f"refused pickle opcode {op.name}")
+            if n > MAX_OPS:
+                raise NpzError(f"pickle has more than {MAX_OPS} opcodes")
+    except (ValueError, EOFError) as e:  # a length past the end, an unknown opcode, a truncated stream
+        raise NpzError(f"malformed pickle ({e})") from None
 
 
 def load_pickle_data(data: bytes):
-    """The value a numpy object-array pickle describes, built from data only."""
-    stack: list = []
-    memo: dict = {}
+    """The value a pickle of numpy arrays and plain data describes, nothing else built or called."""
+    _check_ops(data)
     try:
-        for op, arg, _ in pickletools.genops(data):
-            if op.name in _SKIP:
-                if op.name == "MEMOIZE":
-                    memo[len(memo)] = stack[-1]
-                elif op.name in ("BINPUT", "LONG_BINPUT", "PUT"):
-                    memo[arg] = stack[-1]
-                continue
-            _step(op.name, arg, stack, memo)
-    except (ValueError, IndexError, KeyError, TypeError, AttributeError) as e:
-        raise NpzError(f"malformed pickle ({type(e).__name__}: {e})") from None
-    if len(stack) != 1:
-        raise NpzError("malformed pickle (stack)")
-    return _final(stack[0])
+        return _Restricted(io.BytesIO(data)).load()
+    except NpzError:
+        raise
+    except (pickle.UnpicklingError, ValueError, TypeError, KeyError, IndexError, AttributeError, EOFError,
+            MemoryError, OverflowError, RecursionError) as e:
+        raise NpzError(f"malformed pickle ({type(e).__name__}: {str(e)[:120]})") from None
 
 
 def _member(raw: bytes, name: str):
-    f = io.BytesIO(raw)
-    version = np.lib.format.read_magic(f)
-    if version not in ((1, 0), (2, 0)):
-        raise NpzError(f"member {name}: .npy format {version} is not read")
-    read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
-    _, _, dtype = read(f)  # the header only
-    if not dtype.hasobject:
-        return np.load(io.BytesIO(raw), allow_pickle=False)
-    return load_pickle_data(raw[f.tell():])
+    from dcorr.manifests.codec import npy_header
+
+    try:
+        shape, fortran, dtype, offset = npy_header(raw)
+    except (ValueError, SyntaxError, UnicodeDecodeError) as e:
+        raise NpzError(f"member {name}: bad .npy header ({e})") from None
+    if dtype.hasobject:
+        return load_pickle_data(raw[offset:])
+    if int(np.prod(shape, dtype=np.float64)) * dtype.itemsize != len(raw) - offset:
+        raise NpzError(f"member {name}: header claims {shape} {dtype}, the member holds {len(raw) - offset} bytes")
+    a = np.frombuffer(raw, dtype, offset=offset).reshape(shape[::-1] if fortran else shape)
+    return np.array(a.T if fortran else a)
+
+
+def _zip(fh, path: str) -> dict:
+    out, total = {}, 0
+    with zipfile.ZipFile(fh) as z:
+        for info in z.infolist():
+            total += info.file_size
+            if total > MAX_FILE:
+                raise NpzError(f"{path}: members hold more than {MAX_FILE} bytes decompressed")
+            name = info.filename[:-4] if info.filename.endswith(".npy") else info.filename
+            out[name] = _member(z.read(info), name)
+    return out
 
 
 def read_npz(path: str) -> dict:
-    """{member name: array or object} of an .npz, never unpickling."""
+    """{key: value} of a scene-info file (a raw pickle of a dict, or a numpy .npz), never unpickling
+    anything but data."""
     from dcorr.manifests.store import open_regular
 
-    out = {}
     try:
-        with open_regular(path) as fh, zipfile.ZipFile(fh) as z:
-            for info in z.infolist():
-                if info.file_size > MAX_MEMBER:
-                    raise NpzError(f"{path}: member {info.filename} is {info.file_size} bytes (limit {MAX_MEMBER})")
-                name = info.filename[:-4] if info.filename.endswith(".npy") else info.filename
-                out[name] = _member(z.read(info), name)
+        with open_regular(path) as fh:
+            head = fh.read(MAX_FILE + 1)
+        if len(head) > MAX_FILE:
+            raise NpzError(f"{path}: larger than {MAX_FILE} bytes")
+        if head[:2] == b"PK":
+            return _zip(io.BytesIO(head), path)
+        if head[:1] == b"\x80":
+            doc = load_pickle_data(head)
+            if not isinstance(doc, dict):
+                raise NpzError(f"{path}: the pickle holds a {type(doc).__name__}, not a dict of arrays")
+            return doc
+        raise NpzError(f"{path}: neither an .npz (zip) nor a pickled dict (first bytes {head[:4]!r})")
     except zipfile.BadZipFile as e:
         raise NpzError(f"{path}: not an .npz ({e})") from None
     except NpzError as e:
-        raise NpzError(f"{path}: {e}") from None
-    except ValueError as e:
-        raise NpzError(f"{path}: unreadable member ({e})") from None
-    return out
+        raise NpzError(e.args[0] if str(e).startswith(path) else f"{path}: {e}") from None
 
 
 __all__ = ["NpzError", "load_pickle_data", "read_npz"]

@@ -56,6 +56,19 @@ MATCHERS: dict[str, Callable[[MatcherConf, Runtime], Matcher]] = {
 ALIASES: dict[str, str] = {"loftr": "loftr-outdoor", "lightglue": "lightglue-disk"}
 LEARNED = frozenset(name for name in MATCHERS if not name.startswith("sift-"))  # kornia's, with weight files
 
+# How each learned matcher's own code runs it: `dcorr benchmark` rows use these, builds keep
+# MatcherConf's defaults (N = 2000 as the paper; half precision on CUDA). XFeat's detectAndCompute:
+# top_k 4096 on the image as given; cvg/LightGlue's extractors: resize to a long side of 1024,
+# enlarging smaller images, DISK with 2048 keypoints (its README), ALIKED in its threshold mode
+# (0.2, every keypoint above it); every model in full precision.
+FP32 = {"matcher_precision": "fp32"}
+AUTHORS: dict[str, dict] = {
+    "xfeat-lighterglue": {"n_features": 4096, "max_side": 8192, **FP32},  # 8192: no resize of its own
+    "lightglue-disk": {"n_features": 2048, "max_side": 1024, "matcher_upscale": True, **FP32},
+    "lightglue-aliked": {"detection_threshold": 0.2, "max_side": 1024, "matcher_upscale": True, **FP32},
+    "loftr-outdoor": dict(FP32), "loftr-indoor": dict(FP32),
+}
+
 
 def matchers_help() -> str:
     """'sift-nn | … | lightglue-disk (lightglue) | …': the registry's names with their aliases."""

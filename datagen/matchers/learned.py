@@ -49,8 +49,9 @@ def _load(path) -> dict:
     return sd
 
 
-def image_tensor(frame, max_side: int, multiple: int = 1, gray: bool = False, device=None):
-    """Frame → (1, C, H, W) float32 in [0, 1] at ≤ max_side, and (sx, sy): tensor px per original px."""
+def image_tensor(frame, max_side: int, multiple: int = 1, gray: bool = False, device=None, upscale: bool = False):
+    """Frame → (1, C, H, W) float32 in [0, 1] at ≤ max_side (= max_side when upscale: the authors'
+    extractor resize), and (sx, sy): tensor px per original px."""
     import torch
 
     img = frame.image
@@ -59,11 +60,11 @@ def image_tensor(frame, max_side: int, multiple: int = 1, gray: bool = False, de
     if not gray and img.ndim == 2:
         img = cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
     h, w = img.shape[:2]
-    s = min(1.0, max_side / max(h, w))
+    s = max_side / max(h, w) if upscale else min(1.0, max_side / max(h, w))
     tw, th = max(multiple, int(round(w * s)) // multiple * multiple), max(multiple,
                                                                           int(round(h * s)) // multiple * multiple)
     if (tw, th) != (w, h):
-        img = cv2.resize(img, (tw, th), interpolation=cv2.INTER_AREA)
+        img = cv2.resize(img, (tw, th), interpolation=cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR)
     t = torch.from_numpy(np.ascontiguousarray(img)).float().div_(255.0)
     t = t[None, None] if gray else t.permute(2, 0, 1)[None]
     ow, oh = frame.orig_size
@@ -108,12 +109,17 @@ class KeypointFeatures:
 
 # --- LightGlue family -------------------------------------------------------------------------------
 
-def _lightglue(features: str, path, device):
+def half(conf, device) -> bool:
+    """Half precision: only on CUDA and only under --matcher-precision auto (the authors run fp32)."""
+    return device.type == "cuda" and conf.matcher_precision == "auto"
+
+
+def _lightglue(features: str, path, device, mp: bool = False):
     import torch
     from kornia.feature import LightGlue
 
     arch = {k: v for k, v in LightGlue.features[features].items() if k != "weights"}
-    model = LightGlue(features=None, flash=device.type == "cuda", mp=device.type == "cuda", **arch)
+    model = LightGlue(features=None, flash=device.type == "cuda", mp=mp, **arch)
     sd = lightglue_state(_load(path), model.conf.n_layers)
     own = model.state_dict()
     learned = {n for n, _ in model.named_parameters()}
@@ -146,14 +152,14 @@ def lightglue_state(sd: dict, n_layers: int) -> dict:
     return sd
 
 
-def _extractor(kind: str, path, n: int, device):
+def _extractor(kind: str, path, n: int, device, threshold: float = 0.0):
     from kornia.feature import ALIKED, DISK, XFeat
 
     if kind == "disk":
         m = DISK()
         m.load_state_dict(_load(path)["extractor"])
-    elif kind == "aliked":
-        m = ALIKED(model_name="aliked-n16", max_num_keypoints=n, detection_threshold=0.0)
+    elif kind == "aliked":  # top-k mode (threshold 0), or the authors' threshold mode (every keypoint above it)
+        m = ALIKED(model_name="aliked-n16", max_num_keypoints=-1 if threshold > 0 else n, detection_threshold=threshold)
         m.load_state_dict(_load(path))
     else:
         m = XFeat(top_k=n)
@@ -168,17 +174,18 @@ class LightGlueMatcher(_Batched):
         self.conf, self.kind, self.name, self.batch = conf, kind, name, runtime.batch
         self.device = pick_device(runtime.device)
         self.max_side = conf.max_side or 1024
-        key = (name, conf.weights, str(self.device), conf.n_features)
+        mp = half(conf, self.device)
+        key = (name, conf.weights, str(self.device), conf.n_features, conf.detection_threshold, mp)
         if key not in _MODELS:
             ext_path, lg_path = W.resolve(name, conf.weights)
-            _MODELS[key] = (_extractor(kind, ext_path, conf.n_features, self.device),
-                            _lightglue(kind, lg_path, self.device)[0])
+            _MODELS[key] = (_extractor(kind, ext_path, conf.n_features, self.device, conf.detection_threshold),
+                            _lightglue(kind, lg_path, self.device, mp)[0])
         self.extractor, self.lightglue = _MODELS[key]
 
     def features(self, frame) -> KeypointFeatures:
         import torch
 
-        img, s = image_tensor(frame, self.max_side, device=self.device)
+        img, s = image_tensor(frame, self.max_side, device=self.device, upscale=self.conf.matcher_upscale)
         with torch.inference_mode():
             if self.kind == "disk":
                 f = self.extractor(img, n=self.conf.n_features, pad_if_not_divisible=True)[0]
@@ -242,7 +249,8 @@ class LoFTRMatcher(_Batched):
     def features(self, frame):
         import torch
 
-        img, s = image_tensor(frame, self.max_side, multiple=8, gray=True, device=self.device)
+        img, s = image_tensor(frame, self.max_side, multiple=8, gray=True, device=self.device,
+                              upscale=self.conf.matcher_upscale)
         with torch.inference_mode():
             maps = self.model.extract_features(img)
         return {"maps": maps, "size": (img.shape[3], img.shape[2]), "s": s}
@@ -252,7 +260,7 @@ class LoFTRMatcher(_Batched):
         import torch
 
         out: list = [None] * len(pairs)
-        amp = self.device.type == "cuda"
+        amp = half(self.conf, self.device)
         for chunk in batches([(fa["size"], fb["size"]) for fa, fb in pairs], self.batched(), self.batch):
             data = {f"features{side}": {m: torch.cat([pairs[k][side]["maps"][m] for k in chunk])
                                         for m in ("coarse", "fine")} for side in (0, 1)}

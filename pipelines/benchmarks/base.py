@@ -1,7 +1,7 @@
 """A protocol's settings (the registry and one module per protocol: this package's __init__)."""
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 from dcorr.model.conf import PoseConf
 
@@ -13,6 +13,8 @@ class Protocol:
     resize: int  # the matcher's input long side (px; 0 = original size)
     table: str  # "auc" | "map": what the paper's table reports first
     reference: str  # where the settings come from
+    upscale: bool = False  # images smaller than `resize` are enlarged to it (SuperGlue, LoFTR, glue-factory)
+    matcher_side: dict = field(default_factory=dict)  # learned matcher → its input long side under this protocol
 
     def pose_with(self, given: dict) -> PoseConf:
         """The protocol's estimator settings with the options given on the command line (PoseConf field
@@ -21,3 +23,14 @@ class Protocol:
         if "threshold" in given and "threshold_px" not in given:
             given["threshold_px"] = None
         return replace(self.pose, **given)
+
+    def matcher_options(self, matcher: str) -> dict:
+        """Build options that run `matcher` as its authors do (datagen.matchers.AUTHORS), with this
+        protocol's input size where its reference runs the matcher at it."""
+        from dcorr.datagen.matchers import AUTHORS, resolve
+
+        name = resolve(matcher)
+        opts = dict(AUTHORS.get(name, {}))
+        if name in self.matcher_side:
+            opts["max_side"] = self.matcher_side[name]
+        return opts
