@@ -31,7 +31,7 @@ from functools import cached_property
 from pathlib import Path
 
 from .errors import DatasetError
-from .store import Store, create_new
+from .store import Store, create_new, not_special
 
 DATASET_JSON = "dataset.json"
 SHARDS = "shards"
@@ -53,6 +53,13 @@ OWN = frozenset({DATASET_JSON, SHARDS, MANIFESTS, SOURCES, SFM, TMP, LOCK, CARD,
 PUBLIC = (CARD, CARD_PLOT, DATASET_JSON, f"{SHARDS}/*.tar", f"{MANIFESTS}/*.parquet")
 PRIVATE = (".*", "*/.*")  # hidden names anywhere: locks, temp files, `.broken-*` manifests
 CARD_MARK = "<!-- written by dcorr card: dcorr replaces this file when the card is made again -->"
+RUN_CONFIG, RUN_METRICS = "config.json", "metrics.jsonl"  # what makes a folder a training run (model/run_dir.py)
+
+
+def is_run(path) -> bool:
+    """A training run folder: config.json and metrics.jsonl written by a run."""
+    path = Path(path)
+    return (path / RUN_CONFIG).is_file() and (path / RUN_METRICS).exists()
 
 KEY_RE = re.compile(r"^[A-Za-z0-9_-]+\Z")  # \Z: "$" also matches before a trailing newline
 SHARD_RE = re.compile(r"^(?P<unit>[A-Za-z0-9_-]+)-(?P<part>\d{3})\.tar\Z")
@@ -272,6 +279,7 @@ def write_json(path: Path, doc) -> None:
     """Atomic: a reader sees the old file or the new one, never half of one; never through a link."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp")
+    not_special(str(path))
     with create_new(str(tmp)) as f:
         f.write(json.dumps(doc, indent=2, sort_keys=True).encode())
     os.replace(tmp, path)

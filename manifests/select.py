@@ -123,7 +123,8 @@ def write_subset(roots, sel: Selection, out: str, expr: str = "") -> dict:
            "pairs": len(t), SHARDS: {k: sorted(v) for k, v in sorted(by_shard.items())}}
     from .output import write_file
 
-    write_file(str(out), json.dumps(doc, indent=2, sort_keys=True).encode(), "--out")
+    write_file(str(out), json.dumps(doc, indent=2, sort_keys=True).encode(), "--out",
+               inputs=[r for r in roots if not is_url(r)])
     return doc
 
 
@@ -154,7 +155,7 @@ def read_subset(path: str | Path) -> dict[str, frozenset[str]]:
     file names (a subset file never gets to run `pipe:` commands, reach other URLs or leave its
     datasets): anything else is refused naming the file and the entry."""
     try:
-        with open_regular(str(path)) as f:
+        with open_regular(str(path), follow=True) as f:
             doc = parse_json(f.read(64 << 20), str(path), DcorrError)
     except OSError as e:
         raise DcorrError(f"{path}: not a readable subset file ({e.strerror or e})") from None

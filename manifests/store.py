@@ -154,6 +154,7 @@ class Store:
             return
         target = self.path(rel)
         tmp = os.path.join(os.path.dirname(target), f".{os.path.basename(target)}.tmp")
+        not_special(target)
         try:
             with create_new(tmp) as f:
                 f.write(data)
@@ -270,10 +271,12 @@ def _first(e: BaseException) -> str:
     return (str(e).strip().splitlines() or [type(e).__name__])[0][:200]
 
 
-def open_regular(path: str):
-    """Open a local file for reading only if it is a regular file, without following a symlink at
-    the last component and without blocking on a FIFO (O_NONBLOCK until the type is known)."""
-    flags = os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0)
+def open_regular(path: str, follow: bool = False):
+    """Open a local file for reading only if it is a regular file, without blocking on a FIFO
+    (O_NONBLOCK until the type is known), and — unless `follow` (a file the user names on the command
+    line: their own link is theirs to give) — without following a symlink at the last component (a
+    link planted inside a dataset or run)."""
+    flags = os.O_RDONLY | (0 if follow else getattr(os, "O_NOFOLLOW", 0)) | getattr(os, "O_NONBLOCK", 0)
     try:
         fd = os.open(path, flags)
     except OSError as e:
@@ -293,8 +296,9 @@ def open_regular(path: str):
 
 def read_regular(path, limit: int = 256 << 20) -> bytes:
     """The bytes of a local regular file (never through a FIFO, socket or device: `open_regular`),
-    at most `limit`. The one opener importers read their inputs with, as builds do."""
-    with open_regular(str(path)) as f:
+    at most `limit`. The one opener importers read their inputs with (a link the user names is
+    followed; a FIFO never blocks)."""
+    with open_regular(str(path), follow=True) as f:
         data = f.read(limit + 1)
     if len(data) > limit:
         raise DatasetError(f"{path}: larger than {limit} bytes")
@@ -307,16 +311,27 @@ def read_text(path, limit: int = 256 << 20) -> str:
 
 def check_regular(path) -> None:
     """For libraries that open a path themselves (h5py, pycolmap): refuse a FIFO or device first."""
-    with open_regular(str(path)):
+    with open_regular(str(path), follow=True):
         pass
+
+
+def not_special(path: str) -> None:
+    """Refuse to replace anything at `path` but a regular file or a symlink (the link itself, never its
+    target): a folder, device, FIFO or socket there is not dcorr's to replace (`/dev/full` stays)."""
+    try:
+        mode = os.lstat(path).st_mode
+    except FileNotFoundError:
+        return
+    if not (stat.S_ISREG(mode) or stat.S_ISLNK(mode)):
+        what = "a folder" if stat.S_ISDIR(mode) else "a device, FIFO or socket"
+        raise DatasetError(f"{path}: {what} where dcorr writes a file; dcorr does not replace it")
 
 
 def create_new(path: str):
     """A binary file object for a new file at `path`, never through a symlink: an entry already at
     `path` (a stale temp file, a planted link) is unlinked, then the file is created exclusively."""
+    not_special(path)
     try:
-        if stat.S_ISDIR(os.lstat(path).st_mode):
-            raise DatasetError(f"{path}: a folder where dcorr writes a file")
         os.unlink(path)
     except FileNotFoundError:
         pass

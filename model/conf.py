@@ -146,6 +146,7 @@ class TrainConf:
     resume: bool = field(default=False, metadata={"flag": "resume", "help": "continue RUN/last.ckpt"})
     max_steps_this_run: int | None = None  # stop early (tests simulate an interruption)
     preset: str = ""  # the named preset these values started from (pipelines/presets.py)
+    pose: PoseConf = field(default_factory=lambda: PoseConf(), metadata={"cmds": FT})  # --eval-every's estimator
 
 
 ESTIMATORS = ("opencv-usac", "opencv-ransac", "poselib")  # model/pose.py implements them

@@ -75,7 +75,8 @@ class CorrMAE(nn.Module):
         return order[:, :n_mask], order[:, n_mask:]
 
     def _random_like(self, pts: torch.Tensor, ref: torch.Tensor, u: torch.Tensor | None = None) -> torch.Tensor:
-        """Uniform random keypoints inside each sample's bounding box of `ref` (B, M, 2); zeros when
+        """Uniform random keypoints inside each sample's bounding box of `ref` (B, V, 2), the visible
+        correspondences (the masked ones' extent is what the model must not be told); zeros when
         prompt noise is off. u: given uniform [0, 1) draws of pts' shape (held-out scoring)."""
         if not self.conf.prompt_noise:
             return torch.zeros_like(pts)
@@ -111,7 +112,7 @@ class CorrMAE(nn.Module):
             xa_p, xb_p = gather_points(xa, perm), gather_points(xb, perm)
         else:
             xa_p, xb_p = xa, xb
-        ra, rb = self._random_like(xa, corr[..., :2], ua), self._random_like(xb, corr[..., 2:], ub)
+        ra, rb = self._random_like(xa, vis[..., :2], ua), self._random_like(xb, vis[..., 2:], ub)  # the visible box
         pred_a = self._decode(self.prompt(torch.cat([ra, xb_p], -1)), tok, xb_p, vis[..., 2:])[..., :2]
         pred_b = self._decode(self.prompt(torch.cat([xa_p, rb], -1)), tok, xa_p, vis[..., :2])[..., 2:]
         out = corrmae_loss(pred_a, pred_b, gt, self.conf.lam_dist, self.conf.use_dist)

@@ -15,10 +15,10 @@ import json
 from pathlib import Path
 
 from dcorr.manifests.errors import DcorrError
-from dcorr.manifests.layout import Layout
+from dcorr.manifests.layout import RUN_CONFIG, RUN_METRICS, Layout, is_run
 from dcorr.manifests.lease import flock_file
 
-CONFIG, METRICS, LAST, LOCK = "config.json", "metrics.jsonl", "last.ckpt", ".lock"
+CONFIG, METRICS, LAST, LOCK = RUN_CONFIG, RUN_METRICS, "last.ckpt", ".lock"
 # recorded, not compared on --resume: how a run executes, not what it computes
 EXECUTION = {"resume", "device", "max_steps_this_run", "log_every", "save_every", "deterministic", "preset",
              "loader.workers", "eval_every", "eval_shards"}
@@ -28,21 +28,20 @@ class RunError(DcorrError):
     """A run folder that cannot be used as asked (locked, a dataset, another run's config)."""
 
 
-def is_run(path: Path) -> bool:
-    """A training run folder: config.json and metrics.jsonl written by a run."""
-    return (path / CONFIG).is_file() and (path / METRICS).exists()
-
-
 def check_out(out: Path, shards) -> None:
     """The run folder is a local path (never a URL, nor a path like `s3:/b/x`), not a dataset (nor
     inside one)."""
-    from dcorr.manifests.output import local_out
+    from dcorr.manifests.output import check_output, local_out
+    from dcorr.manifests.store import is_url
 
     here = local_out(out, "--out", "dcorr build, select --out, stats --plot and show --out").resolve()
     for p in (here, *here.parents):
         if p.is_dir() and Layout(p).is_dataset():
             raise RunError(f"--out {out} is {'inside ' if p != here else ''}the dcorr dataset {p}: a run folder "
                            "stays apart from datasets (use e.g. runs/NAME)")
+    if is_run(here):  # the run's own folder (a resume, or a finished run's evaluation): its nesting was checked
+        return
+    check_output(out, "--out", [s for s in shards if not is_url(str(s)) and Path(s).exists()], folder=True)
 
 
 def _flat(d: dict, prefix: str = "") -> dict:

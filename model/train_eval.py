@@ -50,14 +50,15 @@ class PretrainEvaluator:
 
 
 class Evaluator:
-    """--eval-every K: the evaluation endpoints on --eval-shards (at the training N, the eval seed)."""
+    """--eval-every K: the evaluation endpoints on --eval-shards (at the training N, the eval seed,
+    the poses by the run's estimator options)."""
 
     def __init__(self, conf: TrainConf, run):
-        self.run = run
+        self.run, self.pose = run, conf.pose  # the run's estimator (ablate: the ablation's), as the final eval
         self.lconf = LoaderConf(shards=tuple(conf.eval_shards), mode="eval", num_corr=conf.loader.num_corr, seed=0)
 
     def __call__(self, step: int) -> dict:
         from .evaluate import evaluate_model
 
-        rep = evaluate_model(self.run.model, self.lconf, self.run.device)["overall"]
+        rep = evaluate_model(self.run.model, self.lconf, self.run.device, self.pose)["overall"]
         return {"step": step, "eval": {k: rep[k] for k in (*ENDPOINTS, "n_pairs", "failures_ransac")}}

@@ -7,11 +7,12 @@ pretrain  the correspondences CorrMAE reconstructs, chosen by `pretrain_on`:
             gt@R  a controlled mix: GT-true putatives plus GT-false ones (unlabelled ones are neither)
                   so that the input outlier ratio is R, as exactly as the set allows — the
                   outlier level varied with the keypoints, counts and layout held fixed
-          at most M of them, drawn without replacement. Never padded by repetition: a repeated
-          correspondence could sit on both sides of the mask and be copied instead of reconstructed
-          (with repeats, kept = 64 / 128 / 256 / 400 of M = 512 left 96 / 79 / 47 / 18 % of masked
-          targets with an exact visible copy). Short sets are batched with sets of similar size and
-          trimmed to the batch's smallest (`data.bucket_batches`).
+          at most M of them, drawn without replacement from the distinct ones (exact duplicates —
+          SIFT's several orientations at one location — collapse to one). Never padded by
+          repetition: a repeated correspondence could sit on both sides of the mask and be
+          copied instead of reconstructed (with repeats, kept = 64 / 128 / 256 / 400 of M = 512
+          left 96 / 79 / 47 / 18 % of masked targets with an exact visible copy). Short sets are
+          batched with sets of similar size and trimmed to the batch's smallest (`data.bucket_batches`).
 finetune  N putatives (sampled, or padded with random points labelled exactly under the GT E),
           GT epipolar distances, R, t, E and the virtual correspondences of the essential loss.
 eval      the same, with the N drawn by a generator seeded with (seed, pair key): every model, arm
@@ -26,6 +27,17 @@ from dcorr.manifests.geometry import essential, network_coords, primary_inliers,
 
 from .conf import mix_ratio
 
+
+
+def distinct(corr: np.ndarray) -> np.ndarray:
+    """(N,) bool: the first of each set of exactly equal correspondences (SIFT gives one location several
+    orientations, so ~9 % of SIFT-NN putatives repeat another's four coordinates): CorrMAE reads each
+    correspondence once, so a masked target never has a visible twin to copy."""
+    _, first = np.unique(np.ascontiguousarray(corr, np.float32).view(np.dtype((np.void, 16))).ravel(),
+                         return_index=True)
+    out = np.zeros(len(corr), bool)
+    out[first] = True
+    return out
 
 
 def virtual_correspondences(E: np.ndarray, n: int = 20) -> np.ndarray:
@@ -111,10 +123,11 @@ class Transform:
     def _selection(self, s: dict) -> np.ndarray | None:
         on = self.conf.pretrain_on
         if on == "kept":
-            return s["kept"]
+            return s["kept"] & distinct(s["corr"])
         if on == "all":
-            return np.ones(len(s["corr"]), bool)
-        return primary_inliers(s)  # gt: None without GT
+            return distinct(s["corr"])
+        true = primary_inliers(s)  # gt: None without GT
+        return None if true is None else true & distinct(s["corr"])
 
     def _mix(self, s: dict, r: float) -> np.ndarray | None:
         """gt@R: indices of m_in GT-true + m_out GT-false putatives, m_out = round(R·m), m as large as
@@ -122,6 +135,7 @@ class Transform:
         true, lab = primary_inliers(s), primary_labelled(s)
         if true is None:
             return None
+        lab = lab & distinct(s["corr"])
         pos, neg = np.flatnonzero(true & lab), np.flatnonzero(lab & ~true)
         m = self.conf.num_kept or len(pos) + len(neg)
         if r < 1:

@@ -22,7 +22,6 @@ finished (setting, seed) cell is DIR/cells/<setting>-s<seed>.json; builds and ru
 from __future__ import annotations
 
 import json
-import math
 import os
 import shutil
 import time
@@ -60,10 +59,13 @@ def _build(out: Path, sources, matcher: str, conf: AblateConf, split: str, seed:
     from .build import main
     from .conf import ExecConf
     from .presets import preset
-    from .spec import make_conf
+    from .spec import load_spec, make_conf
 
     opts = {**preset(conf.preset).get("build", {}), **conf.build.get(split, {})}
-    bconf = make_conf(sources, matcher=matcher, filter="ransac", seed=seed, **opts)
+    if split == "pretrain" and conf.spec:  # a mixture: its parts' options, the setting's matcher for every part
+        bconf = load_spec(Path(conf.spec), matcher=matcher, filter="ransac", seed=seed, **opts)
+    else:
+        bconf = make_conf(sources, matcher=matcher, filter="ransac", seed=seed, **opts)
     main(bconf, out, quiet=quiet, execution=ExecConf(workers=conf.workers, device=conf.device))  # reuses a finished one
     return out
 
@@ -134,49 +136,86 @@ def _untrained_init(out: Path, conf: AblateConf, seed: int) -> Path:
     return path
 
 
-def _pretrain_cell(out: Path, setting: str, seed: int, conf: AblateConf, data: dict, say, quiet: bool
-                   ) -> tuple[dict, str | None]:
+def pretrain_run(out: Path, setting: str, seed: int) -> Path:
+    return out / "runs" / f"pre-{_slug(setting)}-s{seed}"
+
+
+def _pre_job(out: Path, setting: str, seed: int, conf: AblateConf, data: dict, quiet: bool) -> None:
+    """Phase 1, once per (pre-trained arm, pre-training seed): the CorrMAE run its fine-tunings start
+    from (the copy-init control: the untrained model), before any fine-tuning reads it."""
+    import torch
+
+    if conf.jobs > 1:
+        torch.set_num_threads(1)
+    if setting == COPY_INIT:
+        _untrained_init(out, conf, seed)
+        return
+    _, filt = parse_setting(setting)
+    _train("pretrain", pretrain_run(out, setting, seed), data["pre"][parse_setting(setting)[0]], conf, seed, quiet,
+           pretrain_on=pretrain_on(filt), eval_shards=[str(data["eval"])])
+
+
+def _outliers(out: Path, setting: str, conf: AblateConf, data: dict) -> dict:
+    """What the arm's CorrMAE reads of its pre-training data (measured once per arm, kept in runs/)."""
+    from .ablate_report import data_outliers
+
+    path = out / "runs" / f"read-{_slug(setting)}.json"
+    if not path.exists():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        matcher, filt = parse_setting(setting)
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps({"matcher": matcher, "filter": filt,
+                                   **data_outliers(data["pre"][matcher], pretrain_on(filt), conf)}))
+        os.replace(tmp, path)
+    return json.loads(path.read_text())
+
+
+def _pretrain_row(out: Path, setting: str, seed: int, conf: AblateConf, data: dict) -> tuple[dict, str | None]:
     """(what the row records of pre-training, the --init of its fine-tuning)."""
-    from .ablate_report import data_outliers, pretrain_report, tail_loss
+    from .ablate_report import pretrain_report, tail_loss
 
     if setting == BASELINE:
         return {}, None
     if setting == COPY_INIT:
         init = _untrained_init(out, conf, seed)
         return pretrain_report(init, data["eval"], conf), str(init)
-    matcher, filt = parse_setting(setting)
-    pre_data = data["pre"][matcher]  # built by the parent (`_run_cells`): never two builds of one folder at once
-    row = {"matcher": matcher, "filter": filt, **data_outliers(pre_data, pretrain_on(filt), conf)}
-    pre = out / "runs" / f"pre-{_slug(setting)}-s{seed}"
-    say("pretrain")
-    init = str(_train("pretrain", pre, pre_data, conf, seed, quiet, pretrain_on=pretrain_on(filt),
-                      eval_shards=[str(data["eval"])]))
-    row.update(tail_loss(pre), **pretrain_report(pre / "last.ckpt", data["eval"], conf, pre / "pretrain_eval.json"))
-    return row, init
+    pre = pretrain_run(out, setting, seed)
+    row = {**json.loads((out / "runs" / f"read-{_slug(setting)}.json").read_text()), **tail_loss(pre),
+           **pretrain_report(pre / "last.ckpt", data["eval"], conf, pre / "pretrain_eval.json")}
+    return row, str(pre / "last.ckpt")
 
 
-def _cell(out: Path, setting: str, seed: int, conf: AblateConf, data: dict, clock: _Clock, k: int,
+def finetune_seed(seed: int, k: int) -> int:
+    """Fine-tuning seed k of pre-training seed `seed` (k = 0: the same seed, as unnested runs)."""
+    return seed + 1000 * k
+
+
+def _pose_options(conf: AblateConf) -> dict:
+    """The ablation's estimator as fine-tuning options: its --eval-every curve scores poses the same way."""
+    p = conf.pose
+    return {"estimator": p.estimator, "pose_th": p.threshold, "pose_px": p.threshold_px, "pose_iters": p.max_iters}
+
+
+def _cell(out: Path, setting: str, seed: int, k: int, conf: AblateConf, data: dict, clock: _Clock, n: int,
           quiet: bool) -> dict:
     from dcorr.model.conf import EvalConf
     from dcorr.model.evaluate import evaluate
 
     from .ablate_report import eval_curve
-
-    name = f"{setting} (seed {seed})"
-    row: dict = {"setting": setting, "seed": seed}
-    pre_row, init = _pretrain_cell(out, setting, seed, conf, data, lambda phase: clock.say(k, name, phase), quiet)
-    row.update(pre_row)
-    clock.say(k, name, "finetune")
     from .presets import values
 
-    extra = {"init": init}
+    fseed = finetune_seed(seed, k)
+    row, init = _pretrain_row(out, setting, seed, conf, data)
+    row.update(setting=setting, seed=seed, finetune_seed=fseed)
+    clock.say(n, f"{setting} (seed {seed}, fine-tuning seed {fseed})", "finetune")
+    extra = {"init": init, **{k_: v for k_, v in _pose_options(conf).items() if v is not None}}
     if values("finetune", conf.preset, conf.train.get("finetune", {})).get("eval_every"):  # the preset's or given
         extra["eval_shards"] = [str(data["eval"])]
-    ft = out / "runs" / f"ft-{_slug(setting)}-s{seed}"
-    _train("finetune", ft, data["finetune"], conf, seed, quiet, **extra)
-    clock.say(k, name, "eval")
+    ft = out / "runs" / (f"ft-{_slug(setting)}-s{seed}" + ("" if k == 0 else f"-f{k}"))
+    _train("finetune", ft, data["finetune"], conf, fseed, quiet, **extra)
+    clock.say(n, f"{setting} (seed {seed}, fine-tuning seed {fseed})", "eval")
     rep = evaluate(EvalConf(checkpoint=str(ft / "last.ckpt"), shards=(str(data["eval"]),), device=conf.device,
-                            pose=conf.pose))
+                            pose=conf.pose, num_corr=0))  # every putative, as the field prunes (AP: the curve's N)
     row.update({k_: rep["overall"].get(k_) for k_ in EVAL_KEYS})
     row["pairs"] = [{k_: p[k_] for k_ in ("key", "ap", "f", "f_logit", "err_dlt", "err_ransac")} for p in rep["pairs"]]
     row["curve"] = eval_curve(ft)
@@ -190,16 +229,20 @@ def _settings(conf: AblateConf, pre_has_gt: bool) -> list[str]:
     return out + [s for s in extra if pre_has_gt and s not in out]
 
 
+CHANGEABLE = ("settings", "seeds", "control_seeds", "finetune_seeds", "device", "workers", "jobs", "gt_reference",
+              "controls", "endpoint", "endpoint_steps")  # a resumed ablation may change these (cells are reused)
+
+
 def _check_config(out: Path, conf: AblateConf) -> None:
     cfg = json.loads(json.dumps(asdict(conf)))
     cfg_file = out / "ablate.json"
     if cfg_file.exists():
         old = json.loads(cfg_file.read_text())
-        fixed = [k for k in cfg if k not in ("settings", "seeds", "control_seeds", "device", "workers", "jobs",
-                                             "gt_reference", "controls", "endpoint")]
+        fixed = [k for k in cfg if k not in CHANGEABLE]
         if any(old.get(k) != cfg.get(k) for k in fixed):
             raise DcorrError(f"{out} holds an ablation with another config (only --matchers, --seeds, "
-                             "--control-seeds and --endpoint may change); use a new --out")
+                             "--finetune-seeds, --control-seeds, --endpoint and --endpoint-steps may change); use a "
+                             "new --out")
     cfg_file.write_text(json.dumps(cfg, indent=2))
 
 
@@ -224,50 +267,55 @@ def _prepare(conf: AblateConf, out: Path, quiet: bool) -> dict:
     return data
 
 
-def _cell_file(out: Path, setting: str, seed: int) -> Path:
-    return out / "cells" / f"{_slug(setting)}-s{seed}.json"
+def _cell_file(out: Path, setting: str, seed: int, k: int = 0) -> Path:
+    return out / "cells" / (f"{_slug(setting)}-s{seed}" + ("" if k == 0 else f"-f{k}") + ".json")
 
 
-def _cell_job(out: Path, setting: str, seed: int, conf: AblateConf, data: dict, k: int, n: int, quiet: bool) -> None:
-    """One cell, written atomically (a cell exists only once complete): in this process or a pool's."""
+def _cell_job(out: Path, setting: str, seed: int, k: int, conf: AblateConf, data: dict, n: int, of: int,
+              quiet: bool) -> None:
+    """One fine-tuning cell, written atomically (a cell exists only once complete), here or in a pool."""
     import torch
 
     if conf.jobs > 1:
         torch.set_num_threads(1)
-    clock = _Clock(n, quiet)
-    row = _cell(out, setting, seed, conf, data, clock, k, quiet)
-    cell = _cell_file(out, setting, seed)
+    row = _cell(out, setting, seed, k, conf, data, _Clock(of, quiet), n, quiet)
+    cell = _cell_file(out, setting, seed, k)
     tmp = cell.with_suffix(".tmp")
     tmp.write_text(json.dumps(row, indent=1))
     os.replace(tmp, cell)
 
 
-def _seeds(conf: AblateConf, setting: str, n: int | None = None) -> list[int]:
-    """The seeds a setting is trained with: --seeds, and for the positive control's two arms at least
-    --control-seeds (the contrast the whole run is checked on may need more seeds than the others)."""
+def _seeds(conf: AblateConf, setting: str, n: int | None = None, offset: int = 0) -> list[int]:
+    """The pre-training seeds a setting is trained with: --seeds, and for the positive control's two
+    arms at least --control-seeds; from conf.seed + offset (the pilot's: never the main run's)."""
     k = n if n is not None else conf.seeds
-    if setting in (GT_REFERENCE, POSITIVE_CONTROL):
+    if setting in (GT_REFERENCE, POSITIVE_CONTROL) and n is None:
         k = max(k, conf.control_seeds or 0)
-    return [conf.seed + i for i in range(k)]
+    return [conf.seed + offset + i for i in range(k)]
 
 
 def _run_cells(conf: AblateConf, out: Path, settings: list[str], seeds: int | None, data: dict,
-               quiet: bool) -> list[dict]:
-    """Every (setting, seed) cell, reusing finished ones; --jobs J runs J cells at once (one thread
-    each: small models use a core better one per process than two per model). seeds: how many per
-    setting (None: --seeds), --control-seeds for the positive control's arms."""
+               quiet: bool, offset: int = 0) -> list[dict]:
+    """Every (setting, pre-training seed, fine-tuning seed) cell, reusing finished ones, in two phases
+    so that no run is trained twice at once: the pre-training runs (once per arm and seed), then the
+    fine-tunings (--finetune-seeds per pre-training seed). --jobs J runs J at a time, one thread each.
+    seeds: pre-training seeds per setting (None: --seeds; --control-seeds for the control's arms)."""
     from .distribute import pool_map
 
-    cells = [(s, seed) for s in settings for seed in _seeds(conf, s, seeds)]
-    todo = [(s, seed) for s, seed in cells if not _cell_file(out, s, seed).exists()]
+    cells = [(s, seed, k) for s in settings for seed in _seeds(conf, s, seeds, offset)
+             for k in range(conf.finetune_seeds)]
+    todo = [c for c in cells if not _cell_file(out, *c).exists()]
     data = {**data, "pre": dict(data.get("pre", {}))}
-    for s in sorted({s for s, _ in todo} - {BASELINE, COPY_INIT}):  # builds and held-out checks before the pool
+    for s in sorted({s for s, _, _ in todo} - {BASELINE, COPY_INIT}):  # builds and held-out checks before the pools
         root = pretrain_data(out, s, conf, quiet)
         _check_disjoint(data["eval"], [root])
         data["pre"][parse_setting(s)[0]] = root
-    n = len(todo)
-    pool_map(_cell_job, [(out, s, seed, conf, data, k + 1, n, quiet) for k, (s, seed) in enumerate(todo)], conf.jobs)
-    return [json.loads(_cell_file(out, s, seed).read_text()) for s, seed in cells]
+        _outliers(out, s, conf, data)
+    pre = sorted({(s, seed) for s, seed, _ in todo if s != BASELINE})
+    pool_map(_pre_job, [(out, s, seed, conf, data, quiet) for s, seed in pre], conf.jobs)
+    pool_map(_cell_job, [(out, s, seed, k, conf, data, i + 1, len(todo), quiet)
+                         for i, (s, seed, k) in enumerate(todo)], conf.jobs)
+    return [json.loads(_cell_file(out, *c).read_text()) for c in cells]
 
 
 def main(conf: AblateConf, out: Path, quiet: bool = False) -> Path:
@@ -280,60 +328,62 @@ def main(conf: AblateConf, out: Path, quiet: bool = False) -> Path:
     data = _prepare(conf, out, quiet)
     settings = _settings(conf, data["pre_has_gt"])
     rows = _run_cells(conf, out, settings, None, data, quiet)
-    return write_outputs(out, rows, conf.endpoint)
+    return write_outputs(out, rows, conf.endpoint, conf.endpoint_steps)
 
 
 PILOT_SEEDS = 4  # σ from 2 seeds is too rough to plan with
+PILOT_SEED_OFFSET = 100  # the pilot's pre-training seeds: never the main run's (its cells are not reused)
 
 
-def seeds_needed(sd_diff: float, delta: float, power: float = 0.8, alpha: float = 0.05, cap: int = 10_000) -> int:
-    """Seeds for a paired two-sided t-test of a difference `delta` at `power`, when the per-seed paired
-    difference has SD `sd_diff`: the smallest S with (t₁₋α/₂,S−1 + t_power,S−1) · sd / √S ≤ Δ."""
+def seeds_needed(sd_diff: float, delta: float, power: float = 0.8, alpha: float = 0.05, cap: int = 10_000,
+                 sided: int = 2) -> int:
+    """Seeds for a paired t-test (two-sided, or one-sided in a known direction) of a difference `delta`
+    at `power`, when the per-seed paired difference has SD `sd_diff`: the smallest S with
+    (t₁₋α/sided,S−1 + t_power,S−1) · sd / √S ≤ Δ."""
+    import numpy as np
     from scipy import stats
 
     if not sd_diff > 0:
         return 2
-    for S in range(2, cap):
-        if (stats.t.ppf(1 - alpha / 2, S - 1) + stats.t.ppf(power, S - 1)) * sd_diff / math.sqrt(S) <= delta:
-            return S
-    return cap
+    S = np.arange(2, cap)
+    ok = (stats.t.ppf(1 - alpha / sided, S - 1) + stats.t.ppf(power, S - 1)) * sd_diff / np.sqrt(S) <= delta
+    return int(S[np.argmax(ok)]) if ok.any() else cap
 
 
-def _pilot_arms(data: dict) -> tuple[list[str], str]:
-    if data["pre_has_gt"]:
-        return [GT_REFERENCE, POSITIVE_CONTROL], "the positive control (100 % outliers − GT inliers)"
-    return [BASELINE], "one arm's seed-to-seed spread (√2 σ; no GT for a paired contrast)"
+PILOT_CONTRASTS = ((GT_REFERENCE, BASELINE, "pre-training contrast (GT inliers − none)"),
+                   (POSITIVE_CONTROL, GT_REFERENCE, "positive control (100 % outliers − GT inliers)"))
 
 
 def pilot(conf: AblateConf, out: Path, delta: float, quiet: bool = False) -> str:
-    """Train ≥ 4 seeds of the arms of the main contrast (GT inliers and the positive control when the
-    pre-training data has GT), estimate the SD of their per-seed paired difference — what the main
-    contrasts' intervals are made of — and say how many seeds resolve `delta` (endpoint points). The
-    pilot's cells are the main run's first ones."""
+    """Train ≥ 4 pre-training seeds (from PILOT_SEED_OFFSET: never the main run's) of the arms of the two
+    headline contrasts — no pre-training, GT inliers, 100 % outliers — each with --finetune-seeds,
+    estimate the SD of each contrast's per-seed paired difference at the endpoint, and say how many
+    pre-training seeds each needs at 80 % power (one-sided, its known direction), and a given `delta`."""
     import numpy as np
 
-    from .ablate_report import endpoint_value
+    from .ablate_report import seed_values
 
     out = Path(out)
     data = _prepare(conf, out, quiet)
-    arms, what = _pilot_arms(data)
-    seeds = [conf.seed + k for k in range(max(PILOT_SEEDS, conf.seeds))]
-    rows = _run_cells(conf, out, arms, len(seeds), data, quiet)
-    v = {a: [endpoint_value(r, conf.endpoint) for r in rows if r["setting"] == a] for a in arms}
-    diff = np.subtract(v[arms[1]], v[arms[0]]) if len(arms) == 2 else np.sqrt(2) * (np.asarray(v[arms[0]]) -
-                                                                                    np.mean(v[arms[0]]))
-    sd = float(np.std(diff, ddof=1))
-    scale = 100.0  # endpoints are fractions, shown in points
-    lines = [f"pilot: {conf.endpoint} over seeds {seeds[0]}..{seeds[-1]} (n = {rows[0]['n_pairs']} evaluation pairs)"]
-    lines += [f"  {a}: " + ", ".join(f"{x * scale:.2f}" for x in v[a]) + f"  (SD {np.std(v[a], ddof=1) * scale:.2f})"
-              for a in arms]
-    if len(arms) == 2:
-        lines.append(f"paired difference ({arms[1]} − {arms[0]}): mean {np.mean(diff) * scale:+.2f}, "
-                     f"SD {sd * scale:.2f} points")
-    lines.append(f"SD of the contrast, from {what}: {sd * scale:.2f} points ({len(seeds)} seeds)")
-    for dd in sorted({delta, delta / 2, 2 * delta}):
-        lines.append(f"  Δ = {dd:.2f} points at 80 % power: ≈ {seeds_needed(sd, dd / scale)} seeds per arm")
+    if not data["pre_has_gt"]:
+        raise DcorrError("--pilot needs GT on the pre-training data (its contrasts are GT-inlier pre-training vs "
+                         "none and vs 100 % outliers)")
+    n = max(PILOT_SEEDS, conf.seeds)
+    rows = _run_cells(conf, out, [BASELINE, GT_REFERENCE, POSITIVE_CONTROL], n, data, quiet, PILOT_SEED_OFFSET)
+    v = {a: seed_values([r for r in rows if r["setting"] == a], conf.endpoint, conf.endpoint_steps)
+         for a in (BASELINE, GT_REFERENCE, POSITIVE_CONTROL)}
+    seeds = list(v[BASELINE])
+    lines = [f"pilot: {conf.endpoint} over pre-training seeds {seeds[0]}..{seeds[-1]} × {conf.finetune_seeds} "
+             f"fine-tuning seeds (n = {rows[0]['n_pairs']} evaluation pairs; endpoint steps "
+             f"{conf.endpoint_steps or 'the last 3'})"]
+    lines += [f"  {a}: " + ", ".join(f"{100 * x:.2f}" for x in v[a].values()) for a in v]
+    for arm, ref, what in PILOT_CONTRASTS:
+        d = np.subtract(list(v[arm].values()), list(v[ref].values()))
+        m, sd = float(np.mean(d)), float(np.std(d, ddof=1))
+        lines.append(f"{what}: Δ {100 * m:+.2f}, SD {100 * sd:.2f} points → "
+                     f"{seeds_needed(sd, abs(m), sided=1)} pre-training seeds (one-sided, 80 %); Δ = {delta:.2f}: "
+                     f"{seeds_needed(sd, delta / 100, sided=1)}")
     return "\n".join(lines)
 
 
-__all__ = ["AblateConf", "PILOT_SEEDS", "main", "parse_setting", "pilot", "seeds_needed"]
+__all__ = ["AblateConf", "PILOT_SEEDS", "PILOT_SEED_OFFSET", "main", "parse_setting", "pilot", "seeds_needed"]

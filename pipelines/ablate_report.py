@@ -14,7 +14,7 @@ import numpy as np
 from dcorr.model.metrics import oanet_map, pose_auc
 
 from .conf import BASELINE, COPY_INIT, GT_REFERENCE, POSITIVE_CONTROL
-from .intervals import paired_interval, spearman_interval, t_interval
+from .intervals import spearman, t95, t_interval
 
 PER_PAIR = {"ap": "ap", "f1": "f", "f1_logit": "f_logit"}  # endpoint → the per-pair record it averages
 THRESH = {"5": 0, "10": 1, "20": 2}
@@ -27,7 +27,7 @@ def _mean(vals):
     return float(np.mean(vals)) if vals else None
 
 
-LAST_K = 3  # the endpoint: the mean of the last K evaluation points of a fine-tuning run (--eval-every)
+LAST_K = 3  # the default endpoint: the mean of the last K evaluation points of a fine-tuning run (--eval-every)
 
 
 def _final_value(row: dict, endpoint: str) -> float:
@@ -40,20 +40,32 @@ def _final_value(row: dict, endpoint: str) -> float:
     return (pose_auc(errs) if kind.startswith("auc") else oanet_map(errs))[t]
 
 
-def endpoint_steps(row: dict, endpoint: str) -> list[int]:
-    """The fine-tuning steps the endpoint averages: the last LAST_K evaluation points that carry it
-    ([] without --eval-every: then the final checkpoint's evaluation decides)."""
+def endpoint_steps(row: dict, endpoint: str, window=None) -> list[int]:
+    """The fine-tuning steps the endpoint averages: those of the evaluations in `window` (LO, HI) —
+    fixed before the main run from the pilot —, or the last LAST_K ([] without --eval-every: then
+    the final checkpoint's evaluation decides)."""
     pts = [p for p in row.get("curve") or [] if p.get(endpoint) is not None]
+    if window is not None:
+        return [p["step"] for p in pts if window[0] <= p["step"] <= window[1]]
     return [p["step"] for p in pts[-LAST_K:]] if len(pts) >= LAST_K else []
 
 
-def endpoint_value(row: dict, endpoint: str) -> float:
-    """One seed's value of `endpoint`: the mean over its last LAST_K evaluation points (same pairs, same
-    N), so one noisy step does not decide; the final evaluation when the run has fewer points."""
-    steps = endpoint_steps(row, endpoint)
+def endpoint_value(row: dict, endpoint: str, window=None) -> float:
+    """One cell's value of `endpoint`: the mean over its evaluations at `endpoint_steps` (same pairs,
+    same N), so one noisy step does not decide; the final evaluation when there are none."""
+    steps = endpoint_steps(row, endpoint, window)
     if not steps:
         return _final_value(row, endpoint)
     return float(np.mean([p[endpoint] for p in row["curve"] if p["step"] in steps and p.get(endpoint) is not None]))
+
+
+def seed_values(cells: list[dict], endpoint: str, window=None) -> dict[int, float]:
+    """Per pre-training seed, the endpoint averaged over its fine-tuning seeds (nested design: the
+    pre-training seed is the unit of replication, the fine-tuning seeds within it are averaged)."""
+    by: dict[int, list[float]] = defaultdict(list)
+    for c in cells:
+        by[c["seed"]].append(endpoint_value(c, endpoint, window))
+    return {s: float(np.mean(v)) for s, v in sorted(by.items())}
 
 
 def pretrain_report(ckpt: Path, eval_root: Path, conf, saved: Path | None = None) -> dict:
@@ -137,63 +149,110 @@ def eval_curve(run: Path) -> list[dict]:
 CONTRASTS = (("vs_gt", GT_REFERENCE), ("vs_none", BASELINE), ("vs_copy", COPY_INIT))
 
 
-def _arm(cells: list[dict], endpoint: str) -> dict:
-    cells = sorted(cells, key=lambda c: c["seed"])
-    vals = [endpoint_value(c, endpoint) for c in cells]
-    m, lo, hi = t_interval(vals)
-    row = {k: v for k, v in cells[0].items() if k not in ("pairs", "seed", "curve") and not isinstance(v, float)}
+def _arm(cells: list[dict], endpoint: str, window=None) -> dict:
+    cells = sorted(cells, key=lambda c: (c["seed"], c.get("finetune_seed", c["seed"])))
+    per = seed_values(cells, endpoint, window)
+    m, lo, hi = t_interval(list(per.values()))
+    row = {k: v for k, v in cells[0].items() if k not in ("pairs", "seed", "curve", "finetune_seed")
+           and not isinstance(v, float)}
     for k in ("input_outlier_gt", "input_outlier_epi", "putative_outlier_gt", "putative_outlier_epi",
               "mean_input_matches"):
         row[k] = cells[0].get(k)
     for k in ("ap", "f1", "f1_logit", "auc5", "auc20", "auc5_ransac", "auc20_ransac", "map5", "pretrain_loss", "rec",
               "rec_copy_nearest", "rec_local_affine", "rec_over_copy"):
         row[k] = _mean(c.get(k) for c in cells)
-    row.update(seeds=len(cells), eval_pairs=len(cells[0]["pairs"]), endpoint=endpoint, value=m, value_lo=lo,
-               value_hi=hi, per_seed=vals, seed_list=[c["seed"] for c in cells],
-               endpoint_steps=endpoint_steps(cells[0], endpoint))
+    row.update(seeds=len(per), finetune_seeds=len(cells) // max(1, len(per)), eval_pairs=len(cells[0]["pairs"]),
+               endpoint=endpoint, value=m, value_lo=lo, value_hi=hi, per_seed=list(per.values()),
+               seed_list=list(per), endpoint_steps=endpoint_steps(cells[0], endpoint, window))
     return row
 
 
-def _contrast(r: dict, ref: dict, name: str) -> None:
-    """Δ of arm r against arm ref over the seeds both have (paired: same data order and pairs)."""
+def _paired(r: dict, ref: dict) -> list[float]:
     a = dict(zip(r["seed_list"], r["per_seed"], strict=True))
     b = dict(zip(ref["seed_list"], ref["per_seed"], strict=True))
-    common = sorted(set(a) & set(b))
-    d, lo, hi = paired_interval([a[k] for k in common], [b[k] for k in common])
-    r.update({name: d, f"{name}_lo": lo, f"{name}_hi": hi, f"{name}_half": (hi - lo) / 2, f"{name}_seeds": len(common),
-              f"{name}_sd": float(np.std([a[k] - b[k] for k in common], ddof=1)) if len(common) > 1 else None})
+    return [a[k] - b[k] for k in sorted(set(a) & set(b))]
 
 
-def summarise_rows(cells: list[dict], endpoint: str) -> tuple[list[dict], dict]:
-    """One row per setting (endpoint mean and interval; Δ vs the GT-inlier arm, the primary contrast
-    between pre-trained arms, and vs both no-pre-training rows, each paired by seed), and Spearman's ρ
-    over the pre-trained rows."""
+def _contrast(r: dict, ref: dict, name: str) -> None:
+    """Δ of arm r against arm ref over the pre-training seeds both have (paired: same data order and pairs)."""
+    d = _paired(r, ref)
+    m, lo, hi = t_interval(d)
+    r.update({name: m, f"{name}_lo": lo, f"{name}_hi": hi, f"{name}_half": (hi - lo) / 2, f"{name}_seeds": len(d),
+              f"{name}_sd": float(np.std(d, ddof=1)) if len(d) > 1 else None})
+
+
+def summarise_rows(cells: list[dict], endpoint: str, window=None) -> tuple[list[dict], dict]:
+    """One row per setting (endpoint mean and interval over pre-training seeds; Δ vs the GT-inlier
+    arm and vs both no-pre-training rows, each paired by seed), and the outlier curve's test."""
     by = defaultdict(list)
     for c in cells:
         by[c["setting"]].append(c)
-    rows = {s: _arm(cs, endpoint) for s, cs in by.items()}
+    rows = {s: _arm(cs, endpoint, window) for s, cs in by.items()}
     for s, r in rows.items():
         for name, ref in CONTRASTS:
             if ref in rows and ref != s:
                 _contrast(r, rows[ref], name)
-    pre = [r for s, r in rows.items() if s not in (BASELINE, COPY_INIT) and r.get("input_outlier_gt") is not None]
-    rho = {"rho": None, "lo": None, "hi": None, "arms": len(pre)}
-    if len(pre) >= 3:
-        S = min(r["seeds"] for r in pre)
-        rho_v, lo, hi = spearman_interval([r["input_outlier_gt"] for r in pre], [r["per_seed"][:S] for r in pre])
-        rho = {"rho": rho_v, "lo": lo, "hi": hi, "arms": len(pre)}
-    return list(rows.values()), rho
+    return list(rows.values()), outlier_curve(rows)
+
+
+def outlier_curve(rows: dict) -> dict:
+    """The paper's direction, tested at the run's seed count: per pre-training seed, the least-squares
+    slope of the endpoint on the input outlier ratio over the pre-trained arms, then the 95 %
+    t-interval of the mean slope over seeds (not a bootstrap, which undercovers at 4 seeds); Spearman's
+    ρ of the arm means is descriptive only. And adjacent arms (by outlier ratio) paired by seed, each
+    with the seeds its measured Δ would need at 80 % power."""
+    from .ablate import seeds_needed
+
+    pre = sorted((r for s, r in rows.items() if s not in (BASELINE, COPY_INIT) and r.get("input_outlier_gt")
+                  is not None), key=lambda r: r["input_outlier_gt"])
+    out = {"arms": len(pre), "slope": None, "lo": None, "hi": None, "seeds": 0, "rho": None, "adjacent": []}
+    if len(pre) < 3:
+        return out
+    common = sorted(set.intersection(*(set(r["seed_list"]) for r in pre)))
+    x = np.array([r["input_outlier_gt"] for r in pre])
+    slopes = [float(np.polyfit(x, [dict(zip(r["seed_list"], r["per_seed"], strict=True))[s] for r in pre], 1)[0])
+              for s in common]
+    m, lo, hi = t_interval(slopes)
+    out.update(slope=m, lo=lo, hi=hi, seeds=len(common), rho=spearman(x, [r["value"] for r in pre]))
+    for a, b in zip(pre, pre[1:], strict=False):
+        d = _paired(b, a)
+        dm, dlo, dhi = t_interval(d)
+        sd = float(np.std(d, ddof=1)) if len(d) > 1 else float("nan")
+        out["adjacent"].append({"from": a["setting"], "to": b["setting"], "delta": dm, "lo": dlo, "hi": dhi,
+                                "seeds": len(d), "sd": sd, "resolved": bool(np.isfinite(dlo) and (dlo > 0 or dhi < 0)),
+                                "seeds_needed": seeds_needed(sd, abs(dm)) if np.isfinite(sd) and dm else None})
+    return out
+
+
+def _one_sided(r: dict | None, key: str, direction: int) -> dict | None:
+    """A contrast tested one-sided in its known direction (+1: above 0, −1: below): the 95 % bound on
+    that side over the pre-training seeds; it separates when the bound excludes 0."""
+    if r is None or r.get(f"{key}_seeds", 0) < 2:
+        return None
+    d = r["_paired_" + key]
+    m, sd, n = float(np.mean(d)), float(np.std(d, ddof=1)), len(d)
+    bound = m - direction * t95(n - 1) * sd / np.sqrt(n)
+    lo, hi = (bound, None) if direction > 0 else (None, bound)
+    return {"delta": m, "lo": lo, "hi": hi, "seeds": n, "sd": sd, "direction": "> 0" if direction > 0 else "< 0",
+            "separates": bool(direction * bound > 0)}
 
 
 def positive_control(rows: list[dict]) -> dict | None:
-    """The positive control: Δ (100 % outliers − GT inliers) with its interval, and whether it separates."""
-    pc = next((r for r in rows if r["setting"] == POSITIVE_CONTROL and r.get("vs_gt") is not None), None)
-    if pc is None:
+    """The positive control: Δ (100 % outliers − GT inliers), one-sided (the planted effect lowers the
+    endpoint), and whether its bound excludes 0."""
+    return _one_sided(_with_pairs(rows, POSITIVE_CONTROL, GT_REFERENCE, "vs_gt"), "vs_gt", -1)
+
+
+def pretraining_contrast(rows: list[dict]) -> dict | None:
+    """The paper's own contrast: Δ (GT-inlier pre-training − no pre-training), one-sided (> 0)."""
+    return _one_sided(_with_pairs(rows, GT_REFERENCE, BASELINE, "vs_none"), "vs_none", +1)
+
+
+def _with_pairs(rows: list[dict], arm: str, ref: str, key: str) -> dict | None:
+    by = {r["setting"]: r for r in rows}
+    if arm not in by or ref not in by:
         return None
-    lo, hi = pc["vs_gt_lo"], pc["vs_gt_hi"]
-    separates = bool(np.isfinite(lo) and (lo > 0 or hi < 0))
-    return {"delta": pc["vs_gt"], "lo": lo, "hi": hi, "seeds": pc["vs_gt_seeds"], "sd": pc.get("vs_gt_sd"),
-            "separates": separates}
+    return {**by[arm], "_paired_" + key: _paired(by[arm], by[ref])}
 
 
 def _pts(v, lo=None, hi=None) -> str:
@@ -204,10 +263,12 @@ def _pts(v, lo=None, hi=None) -> str:
     return f"{100 * v:.2f} [{100 * lo:.2f}, {100 * hi:.2f}]"
 
 
-def _delta(r: dict, name: str) -> str:
-    if r.get(name) is None:
+def _delta(r: dict, name: str | None) -> str:
+    """Δ [lo, hi] in points of r's contrast `name` (None: r holds delta, lo, hi itself)."""
+    keys = ("delta", "lo", "hi") if name is None else (name, f"{name}_lo", f"{name}_hi")
+    if r.get(keys[0]) is None:
         return "–"
-    v, lo, hi = r[name], r[f"{name}_lo"], r[f"{name}_hi"]
+    v, lo, hi = (r[k] for k in keys)
     if not np.isfinite(lo):
         return f"{100 * v:+.2f} [–]"
     return f"{100 * v:+.2f} [{100 * lo:+.2f}, {100 * hi:+.2f}]"
@@ -217,58 +278,86 @@ def _ratio(v) -> str:
     return "–" if v is None or not np.isfinite(v) else f"{v:.2f}"
 
 
+def _one_sided_text(c: dict) -> str:
+    bound = f"≥ {100 * c['lo']:+.2f}" if c["lo"] is not None else f"≤ {100 * c['hi']:+.2f}"
+    return (f"{100 * c['delta']:+.2f} points (one-sided 95 %: {bound}; {c['seeds']} pre-training seeds, "
+            f"SD {100 * c['sd']:.2f})")
+
+
+def contrast_line(pc: dict | None, endpoint: str) -> str:
+    if pc is None:
+        return "Pre-training contrast: not run (it needs GT on the pre-training data and --gt-reference)."
+    head = f"Pre-training contrast (GT-inlier pre-training − none, the paper's): Δ {endpoint} {_one_sided_text(pc)}"
+    return head + (" — above 0: pre-training transfers." if pc["separates"] else
+                   " — its bound does not exclude 0: this run does not show that pre-training helps.")
+
+
 def control_line(pc: dict | None, endpoint: str) -> str:
     if pc is None:
         return "Positive control: not run (it needs GT on the pre-training data and --controls)."
-    head = (f"Positive control (100 % outliers − GT inliers, same putatives, {pc['seeds']} seeds): Δ {endpoint} "
-            f"{100 * pc['delta']:+.2f} [{100 * pc['lo']:+.2f}, {100 * pc['hi']:+.2f}] points")
+    head = f"Positive control (100 % outliers − GT inliers, same putatives): Δ {endpoint} {_one_sided_text(pc)}"
     if pc["separates"]:
-        return head + " — its interval excludes 0: the instrument detects the planted effect."
-    return head + (" — its interval contains 0: this run cannot tell GT inliers from pure outliers, so it "
+        return head + " — below 0: the instrument detects the planted effect."
+    return head + (" — its bound does not exclude 0: this run cannot tell GT inliers from pure outliers, so it "
                    "cannot rank the other arms; the table below is not a ranking.")
 
 
-def markdown(rows: list[dict], rho: dict, endpoint: str) -> str:
+def _curve_lines(curve: dict, e: str) -> list[str]:
+    if curve["slope"] is None:
+        return []
+    lines = [f"\nOutlier curve ({curve['arms']} pre-trained arms, {curve['seeds']} pre-training seeds): slope of {e} "
+             f"on the input outlier ratio {100 * curve['slope']:+.2f} points per unit [{100 * curve['lo']:+.2f}, "
+             f"{100 * curve['hi']:+.2f}] (95 % t-interval of the per-seed slopes; negative: {e} falls as outliers "
+             f"rise); Spearman's ρ of the arm means {curve['rho']:+.2f} (descriptive)."]
+    for a in curve["adjacent"]:
+        need = f"≈ {a['seeds_needed']} seeds would resolve it at 80 % power" if a["seeds_needed"] else "no Δ"
+        lines.append(f"- {a['to']} − {a['from']}: {_delta(a, None)} ({'resolved' if a['resolved'] else need})")
+    return lines
+
+
+def markdown(rows: list[dict], curve: dict, endpoint: str) -> str:
     e = endpoint
-    lines = [control_line(positive_control(rows), e), ""]
+    lines = [contrast_line(pretraining_contrast(rows), e), "", control_line(positive_control(rows), e), ""]
     head = (f"| pre-training input | input outlier % (GT / epipolar) | held-out rec ÷ copy-nearest | seeds "
-            f"| eval pairs | {e} [95 %] | AP | F1 | AUC@5° | AUC@20° | AUC@5° (robust) "
+            f"| eval pairs | {e} [95 %] | AP | F1 | AUC@5° (DLT) | AUC@20° (DLT) | AUC@5° (robust) "
             f"| Δ {e} vs GT inliers [95 %] | Δ {e} vs none [95 %] | Δ {e} vs none, copy-init [95 %] |")
     lines += [head, "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
         name = NAMES.get(r["setting"], r["setting"])
+        seeds = f"{r['seeds']}" + (f" × {r['finetune_seeds']}" if r.get("finetune_seeds", 1) > 1 else "")
         lines.append(f"| {name} | {_pts(r.get('input_outlier_gt'))} / {_pts(r.get('input_outlier_epi'))} "
-                     f"| {_ratio(r.get('rec_over_copy'))} | {r['seeds']} | {r['eval_pairs']} "
+                     f"| {_ratio(r.get('rec_over_copy'))} | {seeds} | {r['eval_pairs']} "
                      f"| {_pts(r['value'], r['value_lo'], r['value_hi'])} "
                      f"| {_pts(r['ap'])} | {_pts(r['f1'])} | {_pts(r['auc5'])} | {_pts(r['auc20'])} "
                      f"| {_pts(r['auc5_ransac'])} | {_delta(r, 'vs_gt')} | {_delta(r, 'vs_none')} "
                      f"| {_delta(r, 'vs_copy')} |")
-    if rho["rho"] is not None:
-        lines.append(f"\nSpearman's ρ (input outlier ratio vs {e}, {rho['arms']} pre-trained arms): {rho['rho']:+.2f} "
-                     f"[{rho['lo']:+.2f}, {rho['hi']:+.2f}] (negative: {e} rises as outliers fall; interval: seeds "
-                     "resampled)")
+    lines += _curve_lines(curve, e)
     steps = next((r["endpoint_steps"] for r in rows if r.get("endpoint_steps")), [])
-    when = (f"the mean of the evaluations at fine-tuning steps {', '.join(map(str, steps))}" if steps else
-            "the final checkpoint's evaluation (no --eval-every)")
-    lines.append(f"\nEndpoint: {e}, {when}, at the training N on the same evaluation pairs. Primary contrasts: "
-                 "pre-trained arms vs the GT-inlier arm; intervals: 95 % t-intervals over seeds, Δ over per-seed "
-                 "paired differences. Held-out rec ÷ copy-nearest: the arm's CorrMAE reconstruction loss on the "
-                 "evaluation split over that of copying the nearest visible correspondence (< 1: better than "
-                 "the trivial predictor).")
+    when = (f"the mean of the evaluations at fine-tuning steps {', '.join(map(str, steps))}, at the training N"
+            if steps else "the final checkpoint's evaluation on every putative (no --eval-every)")
+    lines.append(f"\nEndpoint: {e}, {when}, on the same evaluation pairs for every arm; AP, F1 and the AUCs "
+                 "(the pruner's own weighted-eight-point Ê, DLT, and the robust estimator on its predicted inliers) "
+                 "of the final checkpoint on every putative. Seeds: pre-training seeds (× fine-tuning seeds each, "
+                 "averaged within a pre-training seed), the unit of replication; Δ: paired by pre-training seed, "
+                 "95 % t-intervals; the two headline contrasts one-sided in their known direction. Held-out rec ÷ "
+                 "copy-nearest: the arm's CorrMAE reconstruction loss on the evaluation split over that of copying "
+                 "the nearest visible correspondence (< 1: better than the trivial predictor).")
     return "\n".join(lines) + "\n"
 
 
-def write_outputs(out: Path, cells: list[dict], endpoint: str) -> Path:
+def write_outputs(out: Path, cells: list[dict], endpoint: str, window=None) -> Path:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    rows, rho = summarise_rows(cells, endpoint)
+    rows, curve = summarise_rows(cells, endpoint, window)
     flat = [{k: v for k, v in r.items() if not isinstance(v, list)} for r in rows]
     pq.write_table(pa.Table.from_pylist(flat), out / "ablation.parquet")
-    (out / "ablation.json").write_text(json.dumps({"endpoint": endpoint, "rows": rows, "spearman": rho,
-                                                   "positive_control": positive_control(rows)}, indent=2))
+    doc = {"endpoint": endpoint, "endpoint_steps": list(window) if window else None,
+           "pretraining_contrast": pretraining_contrast(rows), "positive_control": positive_control(rows),
+           "outlier_curve": curve, "rows": rows}
+    (out / "ablation.json").write_text(json.dumps(doc, indent=2))
     md = out / "ablation.md"
-    md.write_text(markdown(rows, rho, endpoint))
+    md.write_text(markdown(rows, curve, endpoint))
     plot(out / f"ablation_{endpoint}.png", rows, endpoint)
     if any(c.get("curve") for c in cells):
         plot_curves(out / "ablation_curves.png", cells)

@@ -208,12 +208,12 @@ def run(source: str, rows: list[Row], proto: Protocol, out: Path, pose_given: di
         quiet: bool = False) -> dict:
     """Build each row's matches (a posed source), score every pair, write the outputs; returns
     benchmark.json's doc."""
-    from dcorr.manifests.output import local_out
+    from dcorr.manifests.output import check_output
     from dcorr.manifests.reader import is_dataset
 
     from .benchmark_report import write_outputs
 
-    out = local_out(out)
+    out = check_output(out, "--out", source_inputs(source), folder=True)
     pconf = proto.pose_with(pose_given)
     check_checkpoints(rows)
     side = proto.resize if resize is None else resize
@@ -229,6 +229,17 @@ def run(source: str, rows: list[Row], proto: Protocol, out: Path, pose_given: di
                          "remove DIR/data and re-run")
     _check_scorable(per_row)
     return write_outputs(out, per_row, replace(proto, pose=pconf), 0 if dataset else side, source)
+
+
+def source_inputs(source: str) -> list[str]:
+    """What a benchmark reads: the source (a dataset, or a posed JSON) and the folders of its images."""
+    from dcorr.datagen.sources import discover, inputs
+
+    paths = [source] if Path(source).exists() else []
+    if Path(source).is_file():
+        for spec in discover([source]):
+            paths += sorted({str(Path(p).parent) for p in inputs(spec)[1:]})  # [0]: the JSON itself
+    return paths
 
 
 def _check_scorable(per_row: dict[str, list[dict]]) -> None:

@@ -65,14 +65,19 @@ def write_outputs(out: Path, per_row: dict[str, list[dict]], proto: Protocol, re
     import pyarrow.parquet as pq
 
     from dcorr.manifests.layout import write_json
+    from dcorr.manifests.output import check_output
+    from dcorr.manifests.schema import dcorr_version
 
-    doc = {"protocol": proto.name, "reference": proto.reference, "table": proto.table, "source": source,
+    for name in ("benchmark.json", "per_pair.parquet", "benchmark.png"):  # a user's own files of these names stay
+        check_output(out / name)
+    doc = {"dcorr": dcorr_version(), "protocol": proto.name, "reference": proto.reference, "table": proto.table,
+           "source": source,
            "resize": resize, "pose": asdict(proto.pose), "estimator": proto.pose.estimator,
            "threshold": threshold_text(proto.pose), "rows": [summarise(name, pairs) for name, pairs in per_row.items()]}
     write_json(out / "benchmark.json", doc)
     flat = [{"row": name, **p} for name, pairs in per_row.items() for p in pairs]
     tmp = out / ".per_pair.parquet.tmp"
-    pq.write_table(pa.Table.from_pylist(flat), tmp)
+    pq.write_table(pa.Table.from_pylist(flat).replace_schema_metadata({"dcorr": dcorr_version()}), tmp)
     tmp.replace(out / "per_pair.parquet")
     plot(out / "benchmark.png", per_row, doc)
     return doc

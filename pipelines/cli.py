@@ -111,7 +111,7 @@ def stats(
     tab = st.load(roots)
     rep = st.compute(tab, [b for b in by.split(",") if b])
     if plot:
-        plot = stats_plot(tab, plot)
+        plot = stats_plot(tab, plot, roots)
     if as_json:
         typer.echo(json.dumps(st.rounded(rep), indent=2, sort_keys=True))
         _notes(roots)

@@ -16,10 +16,14 @@ weights_app = typer.Typer(help="offline weights of the learned matchers", invoke
 app.add_typer(weights_app, name="weights")
 
 
-def _done(fn, out: Path, *args) -> None:
-    """Run an importer; its ImporterError (or an unreadable file) is one line."""
+def _done(fn, out: Path, *args, folder: bool = False) -> None:
+    """Run an importer; its ImporterError (or an unreadable file) is one line. Its --out goes through
+    the one output rule first (never onto, into or around an input — the paths among args —, a
+    symlink, a device, a user's file, nor inside a dataset or run)."""
     from dcorr.datagen.importers import run
+    from dcorr.manifests.output import check_output
 
+    check_output(out, "--out", [a for a in args if isinstance(a, Path) and a.exists() and a is not out], folder=folder)
     res = run(fn, *args)
     typer.echo(f"{out}: {json.dumps({k: v for k, v in res.items() if k != 'shards'})}")
 
@@ -179,7 +183,7 @@ def import_hdf5(path: Annotated[Path, typer.Argument(help="OANet/CLNet dump, e.g
     from dcorr.datagen.importers import hdf5_to_dataset
 
     _exists(path)
-    _done(hdf5_to_dataset, out, path, out)
+    _done(hdf5_to_dataset, out, path, out, folder=True)
 
 
 @import_app.command("mvimgnet")
@@ -194,7 +198,7 @@ def import_mvimgnet(root: Annotated[Path, typer.Argument(help="MVImgNet root (<c
     from dcorr.datagen.importers import mvimgnet_to_posed
 
     _exists(root)
-    _done(mvimgnet_to_posed, out, root, out, max_objects, pairs_per_object, min_covisible, seed)
+    _done(mvimgnet_to_posed, out, root, out, max_objects, pairs_per_object, min_covisible, seed, folder=True)
 
 
 @import_app.command("arkit")

@@ -134,7 +134,8 @@ def eval_cmd(**kw):
     eval_table(rep, checkpoint)
 
 
-ABLATE_TRAIN_SKIP = {"seed", "device", "resume", "init", "partial_init", "eval_shards", "workers"}
+ABLATE_TRAIN_SKIP = {"seed", "device", "resume", "init", "partial_init", "eval_shards", "workers", "estimator",
+                     "pose_th", "pose_px", "pose_iters"}  # the estimator: the ablation's own options
 ABLATE_BUILD = ("max_pairs", "gaps", "stride")  # build options an ablation sets per split
 
 
@@ -153,7 +154,11 @@ def ablate(**kw):
     from .ablate import main as run, pilot
 
     own = {o.key: kw.pop(o.key) for o in collect(AblateConf)}
-    conf = make(AblateConf, {k: v for k, v in own.items() if v is not None}, sources=tuple(kw.pop("source")),
+    sources, spec = tuple(kw.pop("source") or ()), kw.pop("spec")
+    if bool(sources) == bool(spec):
+        fail("give the pre-training data as --source (repeatable) or --spec FILE.toml (a mixture), one of them")
+    conf = make(AblateConf, {k: v for k, v in own.items() if v is not None}, sources=sources,
+                spec=str(Path(spec).resolve()) if spec else None,
                 settings=tuple(s.strip() for s in kw.pop("matchers").split(",") if s.strip()),
                 finetune_sources=tuple(kw.pop("finetune_source")), eval_sources=tuple(kw.pop("eval_source")),
                 preset=kw.pop("preset"), train=_stage_values(kw), build=_split_values(kw))
@@ -200,7 +205,11 @@ def _ablate_signature() -> inspect.Signature:
         return P(name, P.KEYWORD_ONLY, default=default, annotation=ann)
 
     head = [
-        opt("source", Annotated[list[str], typer.Option("--source", "-s", help="pre-training sources (repeatable)")]),
+        opt("source", Annotated[Optional[list[str]], typer.Option("--source", "-s", help="pre-training sources "
+                                                                  "(repeatable)")], None),
+        opt("spec", Annotated[Optional[Path], typer.Option(help="pre-training sources as a TOML mixture (as dcorr "
+                                                           "build --spec; every part matched with the setting's "
+                                                           "matcher)")], None),
         opt("matchers", Annotated[str, typer.Option(help="settings MATCHER[+FILTER] (FILTER: none = every putative, "
                                                     "ransac = the kept set, gt = GT-true, gt@R = GT-true + GT-false at "
                                                     "outlier ratio R), e.g. sift-nn,sift-nn+ransac,sift-nn+gt@0.25")]),
@@ -209,8 +218,9 @@ def _ablate_signature() -> inspect.Signature:
         opt("eval_source", Annotated[list[str], typer.Option("--eval-source",
                                                              help="held-out evaluation sources: other scenes")]),
         _out("ablation folder (resumable)"), PRESET,
-        opt("pilot", Annotated[bool, typer.Option(help="train 2 seeds of the no-pre-training arm, estimate the seed "
-                                                  "SD of the endpoint and print the seeds a --delta needs")], False),
+        opt("pilot", Annotated[bool, typer.Option(help="train 4 pre-training seeds (from --seed + 100: never the "
+                                                  "main run's) of no pre-training, GT inliers and 100 % outliers, and "
+                                                  "print each headline contrast's SD and the seeds it needs")], False),
         opt("delta", Annotated[float, typer.Option(min=1e-9, help="--pilot: the difference to resolve (endpoint "
                                                    "points)")], 1.0),
     ]

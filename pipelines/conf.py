@@ -95,8 +95,13 @@ class AblateConf:
     preset: str = "default"
     train: dict = field(default_factory=dict)  # {"pretrain": {option: value}, "finetune": {…}} over the preset
     build: dict = field(default_factory=dict)  # {"pretrain" | "finetune" | "eval": {build option: value}}
-    seeds: int = field(default=1, metadata={"flag": "seeds", "min": 1,
-                                            "help": "training seeds per cell (intervals need ≥ 2)"})
+    spec: str | None = None  # pre-training sources as a TOML mixture (`--spec`, as `dcorr build --spec`)
+    seeds: int = field(default=1, metadata={"flag": "seeds", "min": 1, "max": 1000,
+                                            "help": "pre-training seeds per arm, the unit of replication (intervals "
+                                            "need ≥ 2)"})
+    finetune_seeds: int = field(default=1, metadata={"flag": "finetune-seeds", "min": 1, "max": 100, "help":
+                                "fine-tuning seeds per pre-training seed, averaged within it (the cheaper variance "
+                                "component averaged down)"})
     control_seeds: int | None = field(default=None, metadata={"flag": "control-seeds", "min": 2, "help":
                                       "seeds of the positive control's two arms (GT inliers, 100 % outliers), "
                                       "when more than --seeds"})
@@ -108,6 +113,10 @@ class AblateConf:
                            "vs 100 % outliers) and the copy-init no-pre-training row"})
     endpoint: str = field(default="ap", metadata={"flag": "endpoint", "choices": ENDPOINTS, "help":
                           "the metric the intervals are computed on (ap: per-pair average precision)"})
+    endpoint_steps: tuple[float, float] | None = field(default=None, metadata={"flag": "endpoint-steps", "min": 0,
+                                                       "help": "the endpoint is the mean of the evaluations at "
+                                                       "fine-tuning steps in LO:HI (--eval-every; default: the last "
+                                                       "3)"})
     device: str = field(default="auto", metadata={"flag": "device", "help": "auto | cpu | cuda[:N]"})
     workers: int | None = field(default=None, metadata={"flag": "workers", "min": 1, "help": "build processes"})
     jobs: int = field(default=1, metadata={"flag": "jobs", "min": 1, "help": "cells trained at once, one thread each "

@@ -16,6 +16,13 @@ import math
 import numpy as np
 
 
+def t95(df: int) -> float:
+    """Student's t 95 % quantile: the one-sided 95 % bound of a contrast with a known direction."""
+    from scipy import stats
+
+    return float(stats.t.ppf(0.95, df))
+
+
 def t975(df: int) -> float:
     """Student's t 97.5 % quantile at `df` degrees of freedom (scipy.stats), at every seed count."""
     from scipy import stats
@@ -50,18 +57,3 @@ def spearman(x, y) -> float:
     if np.ptp(x) == 0 or np.ptp(y) == 0:
         return float("nan")
     return float(stats.spearmanr(x, y).statistic)
-
-
-def spearman_interval(x, per_seed: np.ndarray, n_boot: int = 2000, seed: int = 0) -> tuple[float, float, float]:
-    """ρ between the arms' `x` (input outlier ratios) and their endpoint means, with a 95 %
-    percentile interval from resampling seeds (per_seed: arms × seeds)."""
-    per_seed = np.asarray(per_seed, np.float64)
-    rho = spearman(x, np.nanmean(per_seed, 1))
-    rng = np.random.default_rng(seed)
-    S = per_seed.shape[1]
-    boot = [spearman(x, np.nanmean(per_seed[:, rng.integers(0, S, S)], 1)) for _ in range(n_boot)]
-    boot = [b for b in boot if np.isfinite(b)]
-    if not boot or S < 2:
-        return rho, float("nan"), float("nan")
-    lo, hi = np.percentile(boot, [2.5, 97.5])
-    return rho, float(lo), float(hi)

@@ -66,7 +66,7 @@ def _local_checks(lay: Layout, out: str, specs, given) -> None:
         raise BuildError(f"--out {out} exists and is not a folder")
     if lay.root.is_symlink():
         raise BuildError(f"--out {out} is a symlink: give the folder itself")
-    from dcorr.model.run_dir import is_run
+    from dcorr.manifests.layout import is_run
 
     run = next((p for p in (target, *target.parents) if is_run(p)), None)
     if run is not None:

@@ -8,8 +8,6 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from dcorr.manifests.errors import DcorrError
-
 HEADERS = ["group", "attempted", "ok", "skipped", "gate GT/est.", "corr.", "putative μ", "kept μ", "outl. est μ/med",
            "outl. GT μ/med", "kept P/R (GT)", "pairs >90 % outl."]
 
@@ -49,22 +47,29 @@ def stats_table(rep: dict, roots) -> None:
 
 
 def save_figure(fig, path, **kw) -> None:
-    """fig → path (PNG); a path that cannot be written is one line."""
-    import matplotlib.pyplot as plt
+    """fig → path (PNG with dcorr's mark) inside a folder dcorr writes (a run, an ablation, a
+    benchmark): atomically, never through a link nor over a device; one line if it cannot."""
+    from pathlib import Path
 
-    try:
-        fig.savefig(path, **kw)
-    except OSError as e:
-        raise DcorrError(f"{path}: cannot write the plot ({e.strerror or e})") from None
-    finally:
-        plt.close(fig)
+    from dcorr.manifests.output import figure_bytes
+    from dcorr.manifests.store import Store
+
+    path = Path(path)
+    Store(str(path.parent)).write_bytes(path.name, figure_bytes(fig, **kw))
 
 
-def stats_plot(tab: pa.Table, path: str) -> str:
-    """`dcorr stats --plot`: stats_figure(tab) → a local path or an object-store URL."""
+def stats_plot(tab: pa.Table, path: str, roots=()) -> str:
+    """`dcorr stats --plot`: stats_figure(tab) → a local path or an object-store URL (never into a
+    dataset it reads: `check_output`)."""
     from dcorr.manifests.output import figure_bytes, write_file
 
-    return write_file(path, figure_bytes(stats_figure(tab), dpi=110), "--plot")
+    return write_file(path, figure_bytes(stats_figure(tab), dpi=110), "--plot", inputs=_local(roots))
+
+
+def _local(roots) -> list[str]:
+    from dcorr.manifests.store import is_url
+
+    return [str(r) for r in roots if not is_url(str(r))]
 
 
 def _hist(ax, groups: list[str], ratio: np.ndarray, what: str) -> None:

@@ -155,7 +155,8 @@ def render(root: str, key: str, out: str, max_lines: int = 400, seed: int = 0, l
     'mode', 'drawn', 'counts'}."""
     import cv2
 
-    from dcorr.manifests.output import write_file
+    from dcorr.manifests.output import mark_image, write_file
+    from dcorr.manifests.store import is_url
 
     ext = _ext(out)
     if lines not in LINES:
@@ -171,7 +172,7 @@ def render(root: str, key: str, out: str, max_lines: int = 400, seed: int = 0, l
     ok, data = cv2.imencode(ext, canvas)
     if not ok:
         raise ShowError(f"--out {out}: could not encode the image")
-    path = write_file(out, data.tobytes())
+    path = write_file(out, mark_image(data.tobytes()), inputs=[] if is_url(str(root)) else [root])
     names = {GREEN: "green", RED: "red", GREY: "grey"}
     return {"path": path, "size": [canvas.shape[1], canvas.shape[0]], "images_found": found, "mode": mode,
             "drawn": {names[c]: v for c, v in drawn.items()}, "n_drawn": sum(drawn.values()), "counts": counts}

@@ -24,7 +24,8 @@ execution options such as workers or device are given on the command line):
     weight = 2.0
 
 Relative paths are taken from the spec file's folder. Every value is checked against the option's
-type and range; a wrong one is one line naming the file, the table and the key.
+type and range; a wrong one is one line naming the file, the table and the key. A part with
+`optional = true` is left out where one of its paths does not exist (data only some machines have).
 """
 from __future__ import annotations
 
@@ -96,7 +97,12 @@ def load_spec(path: Path, **overrides) -> Mixture:
     parts = []
     for k, src in enumerate(sources):
         src = dict(src)
+        optional = src.pop("optional", False)
+        if not isinstance(optional, bool):
+            raise BuildError(f"{path}: [[source]] #{k + 1}: optional must be true or false")
         paths = _paths(src, k, path)
+        if optional and not all(p.startswith(SCHEMES) or Path(p).exists() for p in paths):
+            continue  # a part that fits only where its data is (e.g. ../shared/data): skipped elsewhere
         parts.append(make_conf(paths, f"{path}: [[source]] #{k + 1}: ", **{**base, **src, **overrides}))
     if not parts:
         raise BuildError(f"{path}: no [[source]] tables")

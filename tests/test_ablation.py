@@ -167,20 +167,34 @@ def test_ablate_same_putative_arms_mix_intervals_and_resume(tmp_path):
             assert r["vs_gt_seeds"] == 2 and r["vs_copy_seeds"] == 2
         if name != "none":  # every arm with a CorrMAE: its held-out reconstruction against copy-nearest
             assert r["rec_over_copy"] == pytest.approx(r["rec"] / r["rec_copy_nearest"])
-    assert doc["spearman"]["arms"] == 5
-    pc = doc["positive_control"]
+    curve = doc["outlier_curve"]
+    assert curve["arms"] == 5 and curve["seeds"] == 2 and len(curve["adjacent"]) == 4
+    x = [res[s]["input_outlier_gt"] for s in ("sift-nn+gt", "sift-nn+gt@0.25", "sift-nn+ransac", "sift-nn",
+                                               "sift-nn+gt@1.0")]
+    slopes = [np.polyfit(x, [res[s]["per_seed"][k] for s in ("sift-nn+gt", "sift-nn+gt@0.25", "sift-nn+ransac",
+                                                              "sift-nn", "sift-nn+gt@1.0")], 1)[0] for k in (0, 1)]
+    assert curve["slope"] == pytest.approx(np.mean(slopes))  # the per-seed slopes, by hand
+    pc, tc = doc["positive_control"], doc["pretraining_contrast"]
     assert pc["delta"] == pytest.approx(res["sift-nn+gt@1.0"]["vs_gt"]) and pc["seeds"] == 2
+    assert tc["delta"] == pytest.approx(res["sift-nn+gt"]["vs_none"]) and tc["direction"] == "> 0"
+    from scipy import stats
+
+    d = np.subtract(res["sift-nn+gt"]["per_seed"], res["none"]["per_seed"])  # one-sided: mean − t.95 · SE
+    assert tc["lo"] == pytest.approx(d.mean() - stats.t.ppf(0.95, 1) * d.std(ddof=1) / np.sqrt(2))
+    assert tc["hi"] is None and tc["separates"] == (tc["lo"] > 0)
     md = (out / "ablation.md").read_text()
-    assert md.startswith("Positive control") and "copy-init" in md and "GT inliers" in md and "Spearman" in md
+    assert md.startswith("Pre-training contrast") and "Positive control" in md and "copy-init" in md
+    assert "Outlier curve" in md
     assert (out / "ablation_ap.png").stat().st_size > 1000
     mtimes = {p.name: p.stat().st_mtime_ns for p in (out / "cells").glob("*.json")}
     assert len(mtimes) == 14
     dcorr(*args)  # re-run: finished cells are reused, not recomputed
     assert {p.name: p.stat().st_mtime_ns for p in (out / "cells").glob("*.json")} == mtimes
     pilot = dcorr(*ABLATE, "--matchers", "sift-nn", "--seeds", "2", "--out", str(out), "--pilot").stdout
-    assert "4 seeds" in pilot and "paired difference (sift-nn+gt@1.0 − sift-nn+gt)" in pilot
-    assert len(list((out / "cells").glob("sift-nn_gt-s*.json"))) == 4  # the pilot's 4 seeds; 2 reused
-    dcorr(*args, "--control-seeds", "4")  # the positive control's arms get 4 seeds (the pilot's), the others 2
+    assert "pre-training seeds 100..103" in pilot and "pre-training contrast (GT inliers − none)" in pilot
+    assert "positive control (100 % outliers − GT inliers)" in pilot
+    assert len(list((out / "cells").glob("sift-nn_gt-s*.json"))) == 6  # the pilot's 4 seeds (100–103), none reused
+    dcorr(*args, "--control-seeds", "4")  # the positive control's arms get 4 seeds, the others 2
     doc = json.loads((out / "ablation.json").read_text())
     res = {r["setting"]: r for r in doc["rows"]}
     assert res["sift-nn+gt@1.0"]["seeds"] == res["sift-nn+gt"]["seeds"] == 4 and res["sift-nn"]["seeds"] == 2
@@ -249,3 +263,64 @@ def test_t_intervals_use_t_at_every_seed_count_beyond_30():
     v = np.random.default_rng(0).normal(0, 1, 40)
     m, lo, hi = t_interval(v)
     assert hi - m == pytest.approx(stats.t.ppf(0.975, 39) * v.std(ddof=1) / np.sqrt(40))
+
+
+def _cell(setting, seed, k, value, x=None):
+    return {"setting": setting, "seed": seed, "finetune_seed": seed + 1000 * k, "pairs": [{"ap": value}],
+            "input_outlier_gt": x, "curve": []}
+
+
+def test_nested_seeds_average_within_a_pretraining_seed_and_pair_by_it():
+    """--finetune-seeds K: a pre-training seed's value is the mean of its K fine-tunings, the unit of
+    replication is the pre-training seed (S − 1 degrees of freedom, not S·K − 1), contrasts pair seeds."""
+    from scipy import stats
+
+    from dcorr.pipelines.ablate_report import pretraining_contrast, seed_values, summarise_rows
+
+    cells = []
+    vals = {"none": {0: (0.50, 0.52), 1: (0.40, 0.44), 2: (0.45, 0.47)},
+            "sift-nn+gt": {0: (0.60, 0.58), 1: (0.47, 0.49), 2: (0.50, 0.56)}}
+    for arm, by in vals.items():
+        for seed, vs in by.items():
+            cells += [_cell(arm, seed, k, v, 0.0 if arm == "sift-nn+gt" else None) for k, v in enumerate(vs)]
+    assert seed_values([c for c in cells if c["setting"] == "none"], "ap") == pytest.approx({0: 0.51, 1: 0.42,
+                                                                                             2: 0.46})
+    rows, _ = summarise_rows(cells, "ap")
+    gt = next(r for r in rows if r["setting"] == "sift-nn+gt")
+    d = np.array([0.59 - 0.51, 0.48 - 0.42, 0.53 - 0.46])
+    assert gt["seeds"] == 3 and gt["finetune_seeds"] == 2
+    assert gt["vs_none"] == pytest.approx(d.mean())
+    half = stats.t.ppf(0.975, 2) * d.std(ddof=1) / np.sqrt(3)  # df = 2: pre-training seeds
+    assert gt["vs_none_hi"] - gt["vs_none"] == pytest.approx(half)
+    tc = pretraining_contrast(rows)
+    assert tc["lo"] == pytest.approx(d.mean() - stats.t.ppf(0.95, 2) * d.std(ddof=1) / np.sqrt(3))
+    assert tc["separates"] is True and tc["seeds"] == 3
+
+
+def test_the_endpoint_window_averages_the_evaluations_inside_it():
+    from dcorr.pipelines.ablate_report import endpoint_steps, endpoint_value
+
+    row = {"pairs": [{"ap": 0.9}], "curve": [{"step": s, "ap": s / 1000} for s in (25, 50, 75, 100, 125, 150)]}
+    assert endpoint_steps(row, "ap", (25, 100)) == [25, 50, 75, 100]
+    assert endpoint_value(row, "ap", (25, 100)) == pytest.approx(0.0625)
+    assert endpoint_value(row, "ap") == pytest.approx(0.125)  # default: the last 3 (100, 125, 150)
+
+
+def test_the_outlier_curves_slope_interval_holds_its_rate_at_four_seeds():
+    """The percentile bootstrap of ρ over 4 seeds excluded 0 in 12 % of experiments without an effect;
+    the t-interval of the per-seed slope: at most its nominal 5 % (here, 400 null experiments)."""
+    from dcorr.pipelines.ablate_report import outlier_curve
+
+    rng = np.random.default_rng(1)
+    x = [0.0, 0.25, 0.6, 1.0]
+    false = 0
+    for _ in range(400):
+        seed_effect = rng.normal(0, 0.02, 4)  # shared by every arm of a pre-training seed
+        rows = {}
+        for a, xi in enumerate(x):
+            per = list(0.5 + seed_effect + rng.normal(0, 0.01, 4))
+            rows[f"arm{a}"] = {"setting": f"arm{a}", "input_outlier_gt": xi, "per_seed": per, "seed_list": [0, 1, 2, 3],
+                              "value": float(np.mean(per))}
+        c = outlier_curve(rows)
+        false += c["lo"] > 0 or c["hi"] < 0
+    assert false / 400 <= 0.075

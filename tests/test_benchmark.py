@@ -114,21 +114,27 @@ def test_a_resize_and_an_exif_rotation_keep_the_geometry(tmp_path):
 @pytest.mark.parametrize("line,needle", [
     ("a.png b.png 0 0 1 2 3", "line 2: expected 38 fields"),
     ("a.png b.png 5 0 " + " ".join(["1"] * 34), "line 2: rotations must be 0, 1, 2 or 3"),
-    ("../x.png b.png 0 0 " + " ".join(_f(np.eye(3)) * 2 + _f(np.eye(4))), "outside --images"),
+    ("../x.png b.png 0 0 " + " ".join(_f(np.eye(3)) * 2 + _f(np.eye(4) + np.eye(4, k=3))), "outside --images"),
     ("a.png b.png 0 0 " + " ".join(_f(np.eye(3)) * 2 + _f(2 * np.eye(4))), "not a rigid transform"),
-    ("pipe:x b.png 0 0 " + " ".join(_f(np.eye(3)) * 2 + _f(np.eye(4))), "not a local path"),
+    ("a.png b.png 0 0 " + " ".join(_f(np.eye(3)) * 2 + _f(np.eye(4))), "T_0to1's ‖t‖ ≤ 1e-05"),  # t = 0: no direction
+    ("a.png c.png 0 0 " + " ".join(_f(np.eye(3)) * 2 + _f(np.eye(4) + np.eye(4, k=3))), "image 'c.png' is missing"),
+    ("a.png b.png 0 0 " + " ".join(_f(1e300 * np.eye(3)) * 2 + _f(np.eye(4) + np.eye(4, k=3))), "focal lengths"),
+    ("pipe:x b.png 0 0 " + " ".join(_f(np.eye(3)) * 2 + _f(np.eye(4) + np.eye(4, k=3))), "not a local path"),
 ])
 def test_a_bad_line_is_one_error_naming_it_and_nothing_is_written(tmp_path, line, needle):
     from helpers import one_line
 
     (tmp_path / "imgs").mkdir()
-    good = "a.png b.png 0 0 " + " ".join(_f(np.eye(3)) * 2 + _f(np.eye(4)))
+    for n in ("a.png", "b.png"):
+        cv2.imwrite(str(tmp_path / "imgs" / n), np.zeros((48, 64, 3), np.uint8))
+    good = "a.png b.png 0 0 " + " ".join(_f(np.eye(3)) * 2 + _f(np.eye(4) + np.eye(4, k=3)))  # t = (1, 0, 0)
     (tmp_path / "pairs.txt").write_text(good + "\n" + line + "\n")
     out = tmp_path / "posed.json"
     p = dcorr("import", "pairs", str(tmp_path / "pairs.txt"), "--images", str(tmp_path / "imgs"), "--out", str(out),
               "--resize", "64", "48", check=False)
     one_line(p, 2, needle)
     assert sorted(x.name for x in tmp_path.iterdir()) == ["imgs", "pairs.txt"]
+    assert sorted(x.name for x in (tmp_path / "imgs").iterdir()) == ["a.png", "b.png"]
 
 
 def _objects(items: list) -> np.ndarray:
@@ -200,9 +206,10 @@ def test_a_hostile_npz_is_refused_without_running_anything(tmp_path):
             return (os.system, (f"touch {marker}",))
 
     npz = tmp_path / "evil.npz"
+    (tmp_path / "root").mkdir()
     np.savez(npz, image_paths=_objects([Evil(), "a"]), intrinsics=np.zeros(2), poses=np.zeros(2),
              pair_infos=np.zeros(2))
-    one_line(dcorr("import", "megadepth-npz", str(npz), "--root", str(tmp_path), "--out", str(tmp_path / "x.json"),
+    one_line(dcorr("import", "megadepth-npz", str(npz), "--root", str(tmp_path / "root"), "--out", str(tmp_path / "x.json"),
                    check=False), 2, "refused pickle global")
     assert not marker.exists()
 

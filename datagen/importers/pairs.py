@@ -24,6 +24,7 @@ import cv2
 import numpy as np
 
 from dcorr.manifests.reader import local_path
+from dcorr.manifests.values import intrinsics_problem, rotation_problem, translation_problem
 
 from ..frames import load_image
 from ..sources.posed import FORMAT
@@ -44,22 +45,32 @@ def _numbers(parts: list[str], where: str) -> np.ndarray:
 
 
 def _check_K(K: np.ndarray, where: str) -> None:
-    if not (K[0, 0] > 0 and K[1, 1] > 0 and np.allclose(K[2], [0, 0, 1]) and K[1, 0] == 0 and K[2, 0] == 0):
-        raise ImporterError(f"{where}: not an intrinsics matrix (fx, fy > 0, last row 0 0 1)")
+    why = intrinsics_problem(K)
+    if why:
+        raise ImporterError(f"{where}: {why}")
 
 
-def _check_T(T: np.ndarray, where: str) -> None:
-    R = T[:3, :3]
-    if not (np.allclose(T[3], [0, 0, 0, 1]) and np.allclose(R @ R.T, np.eye(3), atol=1e-4)
-            and np.linalg.det(R) > 0):
-        raise ImporterError(f"{where}: T_0to1 is not a rigid transform (rotation block and last row 0 0 0 1)")
+def _check_T(T: np.ndarray, where: str, name: str = "T_0to1") -> None:
+    if not (np.isfinite(T).all() and np.allclose(T[3], [0, 0, 0, 1])) or rotation_problem(T[:3, :3]):
+        raise ImporterError(f"{where}: {name} is not a rigid transform (rotation block and last row 0 0 0 1)")
 
 
-def _name(name: str, images: Path, where: str) -> Path:
+def _check_direction(T: np.ndarray, where: str) -> None:
+    why = translation_problem(T[:3, 3])
+    if why:
+        raise ImporterError(f"{where}: T_0to1's {why} (the benchmark scores a translation direction)")
+
+
+def _name(name: str, images: Path, where: str, must_exist: bool = False) -> Path:
+    """An image name of the list, resolved inside `images` (never outside it); must_exist: a regular
+    file there, checked when the list is read (a missing image names its line, not a later build)."""
     local_path(name, where, "image")
     p = (images / name).resolve()
     if images.resolve() not in p.parents:
         raise ImporterError(f"{where}: image {name!r} is outside --images {images}")
+    if must_exist and not p.is_file():
+        raise ImporterError(f"{where}: image {name!r} is {'not a regular file' if p.exists() else 'missing'} in "
+                            f"--images {images}")
     return p
 
 
@@ -77,19 +88,32 @@ def parse_line(line: str, images: Path, where: str) -> dict:
     _check_K(K0, where)
     _check_K(K1, where)
     _check_T(T, where)
-    return {"images": (_name(parts[0], images, where), _name(parts[1], images, where)),
+    _check_direction(T, where)
+    return {"images": (_name(parts[0], images, where, True), _name(parts[1], images, where, True)),
             "rot": (int(rot[0]), int(rot[1])), "K": (K0, K1), "T": T}
 
 
+MAX_LIST_BYTES = 64 << 20  # ScanNet-1500's list is 1 MB; a pair line ~ 600 bytes
+MAX_PAIRS = 100_000
+MAX_LINE = 8192
+
+
 def read_pair_list(path: Path, images: Path) -> list[dict]:
+    """Every line of the list, checked (one error naming the file and line); at most MAX_PAIRS pairs
+    from at most MAX_LIST_BYTES, streamed line by line (a huge list is refused, never read whole)."""
     from dcorr.manifests.store import open_regular
 
-    with open_regular(str(path)) as f:
-        text = f.read().decode("utf-8", errors="replace")
     pairs = []
-    for k, line in enumerate(text.splitlines(), start=1):
-        if line.strip() and not line.lstrip().startswith("#"):
-            pairs.append(parse_line(line, images, f"{path} line {k}"))
+    with open_regular(str(path), follow=True) as f:
+        for k, raw in enumerate(iter(lambda: f.readline(MAX_LINE + 1), b""), start=1):
+            if len(raw) > MAX_LINE:
+                raise ImporterError(f"{path} line {k}: longer than {MAX_LINE} bytes (a pair line has 38 numbers)")
+            if f.tell() > MAX_LIST_BYTES or len(pairs) >= MAX_PAIRS:
+                raise ImporterError(f"{path}: more than {MAX_PAIRS} pairs or {MAX_LIST_BYTES >> 20} MiB (the standard "
+                                    "lists have 1 500): split it")
+            line = raw.decode("utf-8", errors="replace")
+            if line.strip() and not line.lstrip().startswith("#"):
+                pairs.append(parse_line(line, images, f"{path} line {k}"))
     if not pairs:
         raise ImporterError(f"{path}: no pairs")
     return pairs
@@ -194,33 +218,47 @@ def pairs_to_posed(path: Path, images: Path, out: Path, resize=None) -> dict:
 
 
 
+def _sequence(info: dict, name: str, path: Path):
+    v = info[name]
+    if not isinstance(v, (list, tuple)) and not (isinstance(v, np.ndarray) and v.ndim == 1):
+        raise ImporterError(f"{path}: {name} is a {type(v).__name__}, not a list")
+    return v
+
+
 def _npz_pairs(info: dict, path: Path) -> list[tuple[int, int, float]]:
-    rows = info["pair_infos"]
+    rows = _sequence(info, "pair_infos", path)
+    if len(rows) > MAX_PAIRS:
+        raise ImporterError(f"{path}: {len(rows)} pairs (more than {MAX_PAIRS})")
     out = []
     for k in range(len(rows)):
-        row = rows[k]
         try:
-            (i, j), overlap = tuple(row[0]), float(row[1])
-        except (TypeError, ValueError, IndexError):
+            (i, j), overlap = tuple(int(x) for x in rows[k][0]), float(rows[k][1])
+        except (TypeError, ValueError, IndexError, OverflowError):
             raise ImporterError(f"{path}: pair_infos[{k}] is not ((i, j), overlap, …)") from None
-        out.append((int(i), int(j), overlap))
+        if not np.isfinite(overlap):
+            raise ImporterError(f"{path}: pair_infos[{k}] has overlap {overlap!r}")
+        out.append((i, j, overlap))
     return out
 
 
 def _npz_frame(info: dict, i: int, root: Path, path: Path, base: Path) -> dict:
     where = f"{path}: image {i}"
-    n = len(info["image_paths"])
+    n = len(_sequence(info, "image_paths", path))
     if not 0 <= i < n:
         raise ImporterError(f"{where}: index out of range (0 … {n - 1})")
-    name, K, T = info["image_paths"][i], info["intrinsics"][i], info["poses"][i]
+    name, K, T = (_sequence(info, k, path)[i] for k in ("image_paths", "intrinsics", "poses"))
     if not isinstance(name, str) or K is None or T is None:
         raise ImporterError(f"{where}: no image path, intrinsics or pose")
-    K, T = np.asarray(K, np.float64).reshape(3, 3), np.asarray(T, np.float64).reshape(4, 4)
+    try:
+        K, T = np.asarray(K, np.float64).reshape(3, 3), np.asarray(T, np.float64).reshape(4, 4)
+    except (TypeError, ValueError):
+        raise ImporterError(f"{where}: intrinsics / pose are not 3 × 3 / 4 × 4 numbers") from None
     _check_K(K, where)
-    _check_T(T, where)
+    _check_T(T, where, "the pose")
     frame = {"image": rel(_name(name, root, where), base), "K": K.tolist(), "T_cw": T.tolist()}
     depth = info.get("depth_paths")
-    if depth is not None and isinstance(depth[i], str) and (root / depth[i]).is_file():
+    if isinstance(depth, (list, np.ndarray)) and len(depth) == n and isinstance(depth[i], str) and \
+            (root / depth[i]).is_file():
         frame["depth"] = rel(_name(depth[i], root, where), base)
     return frame
 

@@ -138,7 +138,7 @@ def read_npz(path: str) -> dict:
     from dcorr.manifests.store import open_regular
 
     try:
-        with open_regular(path) as fh:
+        with open_regular(path, follow=True) as fh:
             head = fh.read(MAX_FILE + 1)
         if len(head) > MAX_FILE:
             raise NpzError(f"{path}: larger than {MAX_FILE} bytes")

@@ -91,6 +91,9 @@ SCENES: dict[str, Scene] = {
     ),
     # a short, small variant for tests and quick looks
     "small": Scene(quads=_default_quads(), n_frames=60, width=320, height=240, focal=262.5),
+    # another camera and motion (the experiment's fine-tuning domain): a wide-angle lens (≈ 94° across)
+    # looking ahead while it travels, where `default` orbits a fixed target with a 63° lens
+    "wide": Scene(quads=_default_quads(), focal=300.0, target_follows=True, target=(0.0, 0.2, 5.0)),
 }
 
 
