@@ -11,7 +11,8 @@ pairs each), evaluation on held-out wide@11–14 (30 pairs each) and the real st
                  evaluated every 25; prints per step the two contrasts (pre-trained − none, control −
                  GT) with their SD over pre-training seeds, for the candidate endpoints, and the seeds
                  each needs at 80 % power (one-sided) — from which the main run's design is fixed
-  --part main    the pre-registered `dcorr ablate` run (its command, seeds, endpoint: docs/ablation.md)
+  --part main    the pre-registered `dcorr ablate` run (its command, seeds, endpoints: docs/ablation.md),
+                 then the sanity target on held-out rooms of the pre-training domain
 
     python bench/ablation_v4.py --part pilot|main [--out DIR] [--data DIR]
 """
@@ -27,6 +28,8 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
+
+from dcorr.manifests.layout import DATASET_JSON
 
 BIN = Path(sys.executable).parent
 DCORR = str(BIN / "dcorr")
@@ -63,7 +66,7 @@ def builds(data: Path) -> dict:
             "ft": [*[a for s in FT for a in ("--source", s)], "--max-pairs", "10", "--seed", "0"],
             "ev": [*ev_sources, "--max-pairs", "30", "--seed", "1"]}
     for k, opts in cmds.items():
-        if not (d[k] / "dataset.json").exists():
+        if not (d[k] / DATASET_JSON).exists():
             t = time.perf_counter()
             run([DCORR, "build", *opts, "--out", str(d[k]), "--quiet"], threads=2)
             print(f"built {k} in {time.perf_counter() - t:.0f} s", flush=True)
@@ -148,14 +151,66 @@ def report(curves: dict) -> None:
             print(f"  {name:22s} {label:13s} Δ {m:+.2f} SD {sd:.2f} → {need} pre-training seeds (one-sided, 80 %)")
 
 
+# The main run, pre-registered from the pilot (docs/ablation.md#experiment-v4) before it started.
+MAIN_SEEDS, MAIN_FT_SEEDS = 5, 2
+ENDPOINT_STEPS, TRANSFER_STEPS = "150:200", "25:100"
+
+
+def main_command(out: Path, rig: Path | None) -> list[str]:
+    ev = [a for s in EV for a in ("--eval-source", s)] + (["--eval-source", str(rig)] if rig else [])
+    return [DCORR, "ablate", "--spec", str(SPEC), *[a for s in FT for a in ("--finetune-source", s)], *ev,
+            "--finetune-max-pairs", "10", "--eval-max-pairs", "30", "--matchers", "sift-nn,sift-nn+gt@0.25",
+            "--preset", "cpu", "--seeds", str(MAIN_SEEDS), "--finetune-seeds", str(MAIN_FT_SEEDS),
+            "--endpoint-steps", ENDPOINT_STEPS, "--transfer-steps", TRANSFER_STEPS, "--jobs", "2", "--out", str(out),
+            "--quiet"]
+
+
+def held_rooms(data: Path, runs: list[Path]) -> None:
+    """The sanity target on held-out rooms of the pre-training domain (default@200, @201, 60 pairs)."""
+    from dcorr.model.checkpoint import load_checkpoint
+    from dcorr.model.conf import CorrMAEConf, LoaderConf
+    from dcorr.model.corrmae import CorrMAE
+    from dcorr.model.pretrain_eval import HeldOut
+
+    held = data / "held-rooms"
+    if not (held / DATASET_JSON).exists():
+        run([DCORR, "build", "--source", "synthetic:default@200", "--source", "synthetic:default@201", "--out",
+             str(held), "--max-pairs", "30", "--seed", "1", "--quiet"], threads=2)
+    for r in runs:
+        ck = load_checkpoint(r / "last.ckpt")
+        mae = CorrMAEConf(**{k: v for k, v in ck["config"]["mae"].items() if k in CorrMAEConf.__dataclass_fields__})
+        model = CorrMAE(mae)
+        model.load_state_dict(ck["model"])
+        rep = HeldOut([str(held)], LoaderConf(num_kept=256, min_kept=32), mae).report(model, "cpu")
+        ratio = rep["model_over_copy_nearest"]
+        print(f"{r.name}: held-out rooms rec {rep['model']:.5f} (÷ copy-nearest {ratio:.2f}) | "
+              + " · ".join(f"{b} {rep[b]:.5f}" for b in ("copy_nearest", "affine", "homography", "local_affine")),
+              flush=True)
+
+
+def part_main(out: Path, data: Path) -> None:
+    rig = rig_json(data)
+    cmd = main_command(out, rig)
+    print("$ " + " ".join(Path(x).name if x == DCORR else x for x in cmd), flush=True)
+    t = time.perf_counter()
+    p = subprocess.run(cmd, text=True, capture_output=True, env={**os.environ, "GLOG_minloglevel": "2"})
+    print(p.stdout.strip() or p.stderr.strip()[-3000:], flush=True)
+    print(f"wall: {(time.perf_counter() - t) / 60:.1f} min on 2 cores", flush=True)
+    held_rooms(data, sorted((out / "runs").glob("pre-sift-nn_gt-s*")))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--part", choices=("pilot",), required=True)
+    ap.add_argument("--part", choices=("pilot", "main"), required=True)
     ap.add_argument("--out", type=Path, default=Path("out/v4"))
     ap.add_argument("--data", type=Path, default=None)
     a = ap.parse_args()
     a.out.mkdir(parents=True, exist_ok=True)
-    part_pilot(a.out / "pilot", a.data or a.out / "data")
+    data = a.data or a.out / "data"
+    if a.part == "pilot":
+        part_pilot(a.out / "pilot", data)
+    else:
+        part_main(a.out / "main", data)
 
 
 if __name__ == "__main__":

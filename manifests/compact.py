@@ -42,13 +42,40 @@ def compact(root: str | Path, min_files: int = 1, group: int = GROUP) -> dict:
         raise DatasetError(f"{root}: cannot compact ({e.strerror or e}); the manifests are unchanged") from None
 
 
+def _units_of(ds: Dataset, name: str) -> list[str]:
+    md = pq.read_schema(ds.store.open(ds.layout.manifest_rel(name))).metadata or {}
+    return json.loads(md.get(b"dcorr_units", b"[]"))
+
+
+def _merge_compacted(ds: Dataset, names: list[str]) -> int:
+    """Compacted files → one (their units listed together); the new file is written whole before the
+    old ones are removed (a crash in between leaves old files whose units the newer one covers:
+    `Dataset.listing` ignores them, and the next compaction removes them)."""
+    st, lay = ds.store, ds.layout
+    units = [u for n in names for u in _units_of(ds, n)]
+    tab = pa.concat_tables([ds.read_file(n) for n in names])
+    meta = {**schema_metadata(), b"dcorr_units": json.dumps(units).encode()}
+    buf = io.BytesIO()
+    pq.write_table(tab.replace_schema_metadata(meta), buf)
+    nxt = 1 + max(int(n[len(COMPACT_PREFIX):-len(".parquet")]) for n in ds.listing()[0])
+    st.write_bytes(lay.manifest_rel(f"{COMPACT_PREFIX}{nxt:05d}.parquet"), buf.getvalue())
+    for n in names:
+        st.remove(lay.manifest_rel(n))
+    return len(names)
+
+
 def _compact(ds: Dataset, min_files: int, group: int) -> dict:
     st, lay = ds.store, ds.layout
     compacted, units, covered = ds.listing()
-    stale = [n for n in st.list(MANIFESTS) if n.endswith(".parquet") and n[:-8] in covered and not COMPACT_RE.match(n)]
+    stale = [n for n in st.list(MANIFESTS) if n.endswith(".parquet") and (n[:-8] in covered if not COMPACT_RE.match(n)
+                                                                          else n not in compacted)]
     for n in stale:  # finish a compaction a crash interrupted
         st.remove(lay.manifest_rel(n))
-    report = {"compacted_units": 0, "files_written": 0, "removed_covered": len(stale)}
+    report = {"compacted_units": 0, "files_written": 0, "removed_covered": len(stale), "merged_compact": 0}
+    small = [n for n in compacted if len(_units_of(ds, n)) < group] if min_files <= 1 else []
+    if len(small) > 1:  # `dcorr compact`: the small compact files a --compact-every 1 build leaves, merged too
+        report["merged_compact"] = _merge_compacted(ds, small)
+        compacted, units, _ = ds.listing()
     if len(units) < max(1, min_files):
         return report
     nxt = 1 + max((int(n[len(COMPACT_PREFIX):-len(".parquet")]) for n in compacted), default=-1)

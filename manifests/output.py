@@ -104,6 +104,8 @@ def _kind(path: Path) -> str:
 
 def _not_over_inputs(here: Path, s: str, what: str, inputs, folder: bool) -> None:
     for i in inputs:
+        if is_url(str(i)) or not Path(i).exists():  # a synthetic:… name, a URL: nothing local to overlap
+            continue
         src = Path(i).resolve()
         if _inside(here, src) or (folder and _inside(src, here)):
             raise OutputError(f"{what} {s} {'is' if here == src else 'overlaps'} the input {src}: dcorr never writes "

@@ -181,10 +181,15 @@ class Dataset:
         writing a compacted file and deleting its units leaves both; the units' own files are then
         ignored. Names that are not dcorr's (compact-abc.parquet, .tmp files) are ignored."""
         names = [n for n in self.store.list(MANIFESTS) if is_manifest_name(n)]
-        compacted = [n for n in names if COMPACT_RE.match(n)]
         covered: set[str] = set()
-        for n in compacted:
-            covered |= set(self._covered(n))
+        compacted = []
+        for n in sorted((n for n in names if COMPACT_RE.match(n)), reverse=True):  # newest first
+            units = set(self._covered(n))
+            if units and units <= covered:  # merged into a newer compacted file (a crash before its removal)
+                continue
+            compacted.append(n)
+            covered |= units
+        compacted.sort()
         units = [n for n in names if not COMPACT_RE.match(n) and n[:-len(".parquet")] not in covered]
         return compacted, units, covered
 
@@ -233,10 +238,10 @@ class Dataset:
         unknown = [n for n in names if n not in MANIFEST_SCHEMA.names]
         if unknown:
             raise DatasetError(f"{self.root}: not manifest columns: {', '.join(unknown)}")
-        tab = self._snapshot(names)
+        tab = first_rows(self._snapshot(list(dict.fromkeys(["pair_key", *names]))))
         if filter is not None:
             tab = tab.filter(filter)
-        return tab if columns is None else tab.select(columns)
+        return tab.select(names if columns is None else columns)
 
     def _snapshot(self, names: list[str]) -> pa.Table:
         schema = pa.schema([MANIFEST_SCHEMA.field(n) for n in names])
@@ -354,6 +359,28 @@ def _read_manifest(f, names: list[str], schema: pa.Schema) -> pa.Table:
                 t = t.append_column(schema.field(n), pa.nulls(len(t), schema.field(n).type))
         t = t.select(names)
     return t if t.schema.equals(schema) else t.cast(schema)
+
+
+def first_rows(tab: pa.Table) -> pa.Table:
+    """Each pair key's first row only: a key is one pair of a dataset, and a duplicated row (a copied
+    manifest, a hand-edited file) is counted once by every reader (`verify` reports it)."""
+    import numpy as np
+    import pyarrow.compute as pc
+
+    keys = tab["pair_key"]
+    if len(pc.unique(keys)) == len(keys):
+        return tab
+    _, first = np.unique(keys.to_numpy(zero_copy_only=False).astype(str), return_index=True)
+    return tab.take(pa.array(np.sort(first)))
+
+
+def duplicate_keys(root: str | Path) -> list[str]:
+    """Pair keys with more than one manifest row (a `verify` problem)."""
+    import pyarrow.compute as pc
+
+    keys = Dataset(root)._snapshot(["pair_key"])["pair_key"]
+    vc = pc.value_counts(keys).to_pylist()
+    return sorted(d["values"] for d in vc if d["counts"] > 1)
 
 
 def read_manifests(root: str | Path, columns: list[str] | None = None, filter=None) -> pa.Table:

@@ -18,7 +18,7 @@ from .reader import Dataset
 
 COLUMNS = ["pair_key", "source", "source_kind", "domain", "matcher", "filter", "status", "n_putative", "n_kept",
            "outlier_ratio_est", "outlier_ratio_gt", "kept_precision_gt", "kept_recall_gt", "label_kind", "gate",
-           "overlap"]
+           "overlap", "error"]  # error: `--by status,error` groups the skips by their reason
 QUANTILES = (0.1, 0.25, 0.5, 0.75, 0.9)
 HIST_BINS = 10  # outlier-ratio histogram over [0, 1]
 OVERLAP_BIN = 0.1  # --by overlap groups pairs in bins of this width

@@ -42,10 +42,11 @@ def scheme_like(path) -> bool:
 
 def check_not_scheme_like(path, what: str = "path") -> None:
     if scheme_like(path):
-        first = str(path).split("/", 1)[0]
+        first, rest = str(path).split("/", 1)[0], str(path).split("/", 1)[-1].lstrip("/")
+        url = f"file:///{rest}" if first == "file:" else f"{first}//{rest}"  # file: URLs keep the absolute path
         raise DatasetError(f"{what} {path}: its first part {first!r} looks like a URL scheme whose '//' was lost "
-                           f"(pathlib does that to '{first}//…'): give the URL as a string, e.g. "
-                           f"{first}//{str(path).split('/', 1)[-1].lstrip('/')}, or ./{path} for a local folder")
+                           f"(pathlib does that to '{first}//…'): give the URL as a string, e.g. {url}, or ./{path} "
+                           "for a local folder")
 
 
 def _local(root) -> str:

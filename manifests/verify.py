@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from .codec import decode_sample
 from .errors import DatasetError, SampleError, ShardError
 from .layout import MANIFESTS, check_shard_name
-from .reader import Dataset, iter_tar, open_shard
+from .reader import Dataset, duplicate_keys, iter_tar, open_shard
 
 
 @dataclass
@@ -36,9 +36,6 @@ class Report:
 
 
 def _expected(tab: list[dict], rep: Report, where: str) -> dict[str, dict[str, dict]]:
-    dup = [k for k, c in Counter(r["pair_key"] for r in tab).items() if c > 1]
-    if dup:
-        rep.problems.append(f"{len(dup)} duplicated pair keys in manifests, e.g. {dup[0]}")
     expected: dict[str, dict[str, dict]] = {}
     for r in tab:
         if r["status"] != "ok":
@@ -142,6 +139,9 @@ def verify(root, quick: bool = False) -> Report:
         return rep
     tab = ds.manifests(["pair_key", "shard", "status", "unit", "n_putative", "n_kept", "shard_sha256"]).to_pylist()
     rep.units, rep.rows = len({r["unit"] for r in tab}), dict(Counter(r["status"] for r in tab))
+    dup = duplicate_keys(root)  # readers count each key once; two rows of one key are still a problem
+    if dup:
+        rep.problems.append(f"{len(dup)} duplicated pair keys in manifests (readers count each once), e.g. {dup[0]}")
     expected = _expected(tab, rep, ds.store.path(MANIFESTS))
     on_storage = set(ds.layout.shard_files_on_storage())
     rep.shards = len(set(expected) & on_storage)

@@ -52,10 +52,17 @@ def expand_shards(patterns) -> list[str]:
     URL schemes and brace patterns (typed by the user) pass through webdataset's expansion."""
     import webdataset as wds
 
+    from dcorr.manifests.store import is_url
+
     urls: list[str] = []
     for p in patterns:
         if is_dataset(p):
             urls += Dataset(p).shards()
+        elif "{" in p and not is_url(p) and ":" not in p.split("/")[0]:  # a local brace pattern: as a glob is
+            hits = [u for u in wds.shardlists.expand_urls(p) if os.path.isfile(u)]
+            if not hits:
+                raise DcorrError(f"no shards match {p!r}")
+            urls += _committed(hits)  # only existing, committed tars (a missing or uncommitted one is never read)
         elif "{" in p or (":" in p.split("/")[0] and not os.path.exists(p)):
             urls += list(wds.shardlists.expand_urls(p))
         elif os.path.isdir(p):
@@ -72,13 +79,19 @@ def expand_shards(patterns) -> list[str]:
 
 
 def _check_backends(urls: list[str]) -> None:
-    """An object-store URL needs its fsspec backend: say which extra to install now, not after a
-    pass of 'unreadable shards'."""
+    """An object-store URL needs its fsspec backend and a store that answers: say which extra to
+    install, or why the store cannot be read, now, not after a pass of 'unreadable shards'."""
     from dcorr.manifests.store import Store, is_url
 
     for scheme in sorted({u.split("://", 1)[0] for u in urls if is_url(u)}):
         u = next(u for u in urls if u.startswith(f"{scheme}://"))
-        _ = Store(u.rsplit("/", 1)[0]).fs  # imports and configures the backend, or one line with the extra
+        store = Store(u.rsplit("/", 1)[0])
+        _ = store.fs  # imports and configures the backend, or one line with the extra
+        try:  # readable at all (credentials, endpoint): now, before a run folder exists, not after a pass
+            store.exists(u.rsplit("/", 1)[1])
+        except Exception as e:  # noqa: BLE001 - every backend raises its own (NoCredentialsError, ClientError …)
+            first = (str(e).strip().splitlines() or [""])[0][:160]
+            raise DcorrError(f"cannot read {u}: {type(e).__name__}: {first}") from None
 
 
 def _committed(paths: list[str]) -> list[str]:

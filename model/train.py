@@ -299,6 +299,7 @@ def train(conf: TrainConf, quiet: bool = False) -> Path:
     """Run (or resume) a training job; returns the path of the last checkpoint."""
     out = Path(conf.out)
     run_dir.check_out(out, conf.loader.shards)
+    _check_held_out(conf)
     if not conf.loader.subset:
         from .data import expand_shards
 
@@ -312,6 +313,24 @@ def train(conf: TrainConf, quiet: bool = False) -> Path:
     except OSError as e:  # a full disk or a read-only run folder (checkpoints say so themselves)
         raise TrainError(f"{e.filename or out}: {e.strerror or e}; {run_dir.LAST} keeps the last saved state") \
             from None
+
+
+def _check_held_out(conf: TrainConf) -> None:
+    """--eval-shards must be held out: frames the run trains on are refused (the report would call a
+    memorised score held out); shared scenes are allowed (within-scene generalisation)."""
+    if not conf.eval_shards:
+        return
+    from dcorr.manifests.disjoint import check
+    from dcorr.manifests.reader import is_dataset
+    from dcorr.manifests.store import is_url
+
+    def local(roots) -> list[str]:
+        return [s for s in roots if not is_url(str(s)) and is_dataset(s)]
+
+    train_roots = local(conf.loader.shards)
+    ov = check(train_roots, local(conf.eval_shards)) if train_roots else None
+    if ov is not None and ov.shared_frames:
+        raise TrainError(f"--eval-shards is not held out: {ov.problem()}; give other data (another scene or seed)")
 
 
 def _train(conf: TrainConf, quiet: bool) -> Path:

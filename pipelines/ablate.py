@@ -229,8 +229,9 @@ def _settings(conf: AblateConf, pre_has_gt: bool) -> list[str]:
     return out + [s for s in extra if pre_has_gt and s not in out]
 
 
+# a resumed ablation may change these (its cells are reused)
 CHANGEABLE = ("settings", "seeds", "control_seeds", "finetune_seeds", "device", "workers", "jobs", "gt_reference",
-              "controls", "endpoint", "endpoint_steps")  # a resumed ablation may change these (cells are reused)
+              "controls", "endpoint", "endpoint_steps", "transfer_steps")
 
 
 def _check_config(out: Path, conf: AblateConf) -> None:
@@ -253,11 +254,27 @@ def _has_gt(data: Path) -> bool:
     return t.num_rows > 0 and t["outlier_ratio_gt"].null_count < t.num_rows
 
 
-def _prepare(conf: AblateConf, out: Path, quiet: bool) -> dict:
-    (out / "cells").mkdir(parents=True, exist_ok=True)
-    _check_config(out, conf)
+def _check_options(conf: AblateConf) -> None:
+    """Every training option and the pre-training spec, checked before the first build (a typo in
+    --lr-schedule used to be refused after three builds)."""
+    from .presets import train_conf
+    from .spec import load_spec
+
+    for kind in ("pretrain", "finetune"):
+        train_conf(kind, conf.preset, "unused", (), {**conf.train.get(kind, {}), "seed": conf.seed})
     for s in conf.settings:
         parse_setting(s)
+    if conf.spec:
+        load_spec(Path(conf.spec))
+
+
+def _prepare(conf: AblateConf, out: Path, quiet: bool) -> dict:
+    from dcorr.manifests.output import check_output
+
+    _check_options(conf)
+    check_output(out, "--out", [*conf.sources, *conf.finetune_sources, *conf.eval_sources], folder=True)
+    (out / "cells").mkdir(parents=True, exist_ok=True)
+    _check_config(out, conf)
     data = {"finetune": _build(out / "data" / "finetune", conf.finetune_sources, "sift-nn", conf, "finetune",
                                conf.seed, quiet),
             "eval": _build(out / "data" / "eval", conf.eval_sources, "sift-nn", conf, "eval", conf.eval_seed, quiet)}
@@ -328,7 +345,7 @@ def main(conf: AblateConf, out: Path, quiet: bool = False) -> Path:
     data = _prepare(conf, out, quiet)
     settings = _settings(conf, data["pre_has_gt"])
     rows = _run_cells(conf, out, settings, None, data, quiet)
-    return write_outputs(out, rows, conf.endpoint, conf.endpoint_steps)
+    return write_outputs(out, rows, conf.endpoint, conf.endpoint_steps, conf.transfer_steps)
 
 
 PILOT_SEEDS = 4  # σ from 2 seeds is too rough to plan with

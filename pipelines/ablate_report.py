@@ -227,7 +227,7 @@ def outlier_curve(rows: dict) -> dict:
 def _one_sided(r: dict | None, key: str, direction: int) -> dict | None:
     """A contrast tested one-sided in its known direction (+1: above 0, −1: below): the 95 % bound on
     that side over the pre-training seeds; it separates when the bound excludes 0."""
-    if r is None or r.get(f"{key}_seeds", 0) < 2:
+    if r is None or len(r["_paired_" + key]) < 2:
         return None
     d = r["_paired_" + key]
     m, sd, n = float(np.mean(d)), float(np.std(d, ddof=1)), len(d)
@@ -243,9 +243,17 @@ def positive_control(rows: list[dict]) -> dict | None:
     return _one_sided(_with_pairs(rows, POSITIVE_CONTROL, GT_REFERENCE, "vs_gt"), "vs_gt", -1)
 
 
-def pretraining_contrast(rows: list[dict]) -> dict | None:
-    """The paper's own contrast: Δ (GT-inlier pre-training − no pre-training), one-sided (> 0)."""
-    return _one_sided(_with_pairs(rows, GT_REFERENCE, BASELINE, "vs_none"), "vs_none", +1)
+def pretraining_contrast(rows: list[dict], cells: list[dict] | None = None, endpoint: str = "ap",
+                         window=None) -> dict | None:
+    """The paper's own contrast: Δ (GT-inlier pre-training − no pre-training), one-sided (> 0); on
+    `window` (--transfer-steps: where initialisation matters) when given, else the rows' endpoint."""
+    if window is not None and cells is not None:
+        rows = [_arm([c for c in cells if c["setting"] == s], endpoint, window) for s in (GT_REFERENCE, BASELINE)
+                if any(c["setting"] == s for c in cells)]
+    out = _one_sided(_with_pairs(rows, GT_REFERENCE, BASELINE, "vs_none"), "vs_none", +1)
+    if out is not None:
+        out["steps"] = next((r["endpoint_steps"] for r in rows if r["setting"] == GT_REFERENCE), [])
+    return out
 
 
 def _with_pairs(rows: list[dict], arm: str, ref: str, key: str) -> dict | None:
@@ -287,7 +295,9 @@ def _one_sided_text(c: dict) -> str:
 def contrast_line(pc: dict | None, endpoint: str) -> str:
     if pc is None:
         return "Pre-training contrast: not run (it needs GT on the pre-training data and --gt-reference)."
-    head = f"Pre-training contrast (GT-inlier pre-training − none, the paper's): Δ {endpoint} {_one_sided_text(pc)}"
+    at = f" at steps {pc['steps'][0]}–{pc['steps'][-1]}" if pc.get("steps") else ""
+    head = (f"Pre-training contrast (GT-inlier pre-training − none, the paper's): Δ {endpoint}{at} "
+            f"{_one_sided_text(pc)}")
     return head + (" — above 0: pre-training transfers." if pc["separates"] else
                    " — its bound does not exclude 0: this run does not show that pre-training helps.")
 
@@ -315,9 +325,9 @@ def _curve_lines(curve: dict, e: str) -> list[str]:
     return lines
 
 
-def markdown(rows: list[dict], curve: dict, endpoint: str) -> str:
+def markdown(rows: list[dict], curve: dict, endpoint: str, contrast: dict | None = None) -> str:
     e = endpoint
-    lines = [contrast_line(pretraining_contrast(rows), e), "", control_line(positive_control(rows), e), ""]
+    lines = [contrast_line(contrast, e), "", control_line(positive_control(rows), e), ""]
     head = (f"| pre-training input | input outlier % (GT / epipolar) | held-out rec ÷ copy-nearest | seeds "
             f"| eval pairs | {e} [95 %] | AP | F1 | AUC@5° (DLT) | AUC@20° (DLT) | AUC@5° (robust) "
             f"| Δ {e} vs GT inliers [95 %] | Δ {e} vs none [95 %] | Δ {e} vs none, copy-init [95 %] |")
@@ -345,19 +355,21 @@ def markdown(rows: list[dict], curve: dict, endpoint: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_outputs(out: Path, cells: list[dict], endpoint: str, window=None) -> Path:
+def write_outputs(out: Path, cells: list[dict], endpoint: str, window=None, transfer=None) -> Path:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
     rows, curve = summarise_rows(cells, endpoint, window)
+    contrast = pretraining_contrast(rows, cells, endpoint, transfer)
     flat = [{k: v for k, v in r.items() if not isinstance(v, list)} for r in rows]
     pq.write_table(pa.Table.from_pylist(flat), out / "ablation.parquet")
     doc = {"endpoint": endpoint, "endpoint_steps": list(window) if window else None,
-           "pretraining_contrast": pretraining_contrast(rows), "positive_control": positive_control(rows),
+           "transfer_steps": list(transfer) if transfer else None,
+           "pretraining_contrast": contrast, "positive_control": positive_control(rows),
            "outlier_curve": curve, "rows": rows}
     (out / "ablation.json").write_text(json.dumps(doc, indent=2))
     md = out / "ablation.md"
-    md.write_text(markdown(rows, curve, endpoint))
+    md.write_text(markdown(rows, curve, endpoint, contrast))
     plot(out / f"ablation_{endpoint}.png", rows, endpoint)
     if any(c.get("curve") for c in cells):
         plot_curves(out / "ablation_curves.png", cells)

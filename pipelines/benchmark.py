@@ -26,6 +26,7 @@ from dcorr.model.conf import PoseConf
 from .benchmarks import Protocol
 
 BUILD_GATES = {"min_motion": 0.0, "min_gt_inliers": 0}  # every listed pair estimated: GT only scores
+NO_GT = "no GT pose (R, t ≠ 0) or intrinsics"  # a pair that cannot be scored: left out of every row, counted
 STORED = "stored"  # the matcher of a dataset source: its own putatives
 STORED_FILTERS = ("none", "kept")
 
@@ -134,7 +135,7 @@ def score_sample(s: dict, pconf: PoseConf, use_kept: bool = True) -> dict:
     gt = gt_pose(meta)
     kept = np.asarray(s["kept"], bool) if use_kept else np.ones(len(s["corr"]), bool)
     if gt is None:
-        return _record(s["__key__"], (np.inf, np.inf), "no GT pose (R, t ≠ 0) or intrinsics",
+        return _record(s["__key__"], (np.inf, np.inf), NO_GT,
                        n_putative=len(s["corr"]), n_kept=0, n_inliers=0, precision=None, recall=None)
     inp = pose_inputs(meta)
     est = pose.estimate_pixels(s["corr"][kept], inp["K"], pconf, inp["scales"], inp["sizes"])
@@ -160,8 +161,8 @@ def _missing(data: Path, scored: dict) -> list[dict]:
     for r in Dataset(data).manifests(["pair_key", "status", "error"]).to_pylist():
         if r["pair_key"].endswith("-source"):  # the source itself could not be read: no pair was attempted
             raise DcorrError(f"{data}: the source was not built ({r['status']}: {r['error']})")
-        if r["pair_key"] not in scored:
-            why = f"build: {r['status']}" + (f" ({r['error']})" if r["error"] else "")
+        if r["pair_key"] not in scored:  # stored but skipped by the scorer (no GT), or never built (the reason)
+            why = NO_GT if r["status"] == "ok" else f"build: {r['status']}" + (f" ({r['error']})" if r["error"] else "")
             out.append(_record(r["pair_key"], (np.inf, np.inf), why, n_putative=0, n_kept=0, n_inliers=0,
                                precision=None, recall=None))
             scored[r["pair_key"]] = out[-1]
@@ -227,8 +228,8 @@ def run(source: str, rows: list[Row], proto: Protocol, out: Path, pose_given: di
     if len({frozenset(k) for k in keys.values()}) > 1:
         raise DcorrError(f"rows were scored on different pairs ({ {k: len(v) for k, v in keys.items()} }); "
                          "remove DIR/data and re-run")
-    _check_scorable(per_row)
-    return write_outputs(out, per_row, replace(proto, pose=pconf), 0 if dataset else side, source)
+    per_row, unscored = _scorable(per_row)
+    return write_outputs(out, per_row, replace(proto, pose=pconf), 0 if dataset else side, source, unscored)
 
 
 def source_inputs(source: str) -> list[str]:
@@ -242,12 +243,16 @@ def source_inputs(source: str) -> list[str]:
     return paths
 
 
-def _check_scorable(per_row: dict[str, list[dict]]) -> None:
-    """A source whose pairs have no usable GT would print a table of failures: refused instead."""
-    pairs = next(iter(per_row.values()))
-    if pairs and all(p["failure"] == "no GT pose (R, t ≠ 0) or intrinsics" for p in pairs):
-        raise DcorrError("no pair of the source has a GT pose and intrinsics to score against (a benchmark needs "
-                         "a posed pair list: dcorr import pairs / megadepth-npz, or a posed JSON with K and T_cw)")
+def _scorable(per_row: dict[str, list[dict]]) -> tuple[dict[str, list[dict]], list[str]]:
+    """Pairs whose GT cannot score a pose (no R, t = 0, no intrinsics: a 0° translation error would
+    be a perfect score) are left out of every row and listed; a source with none scorable is refused."""
+    unscored = sorted({p["key"] for pairs in per_row.values() for p in pairs if p["failure"] == NO_GT})
+    kept = {name: [p for p in pairs if p["key"] not in set(unscored)] for name, pairs in per_row.items()}
+    if not next(iter(kept.values())):
+        raise DcorrError("no pair of the source has a GT pose (t ≠ 0) and intrinsics to score against (a benchmark "
+                         "needs a posed pair list: dcorr import pairs / megadepth-npz, or a posed JSON with K and "
+                         "T_cw)")
+    return kept, unscored
 
 
 __all__ = ["Row", "rows_from", "run", "score_matcher", "score_sample"]

@@ -57,10 +57,14 @@ def table(doc: dict) -> str:
                      f"| {r[first[0] + '10']:.2f} | {r[first[0] + '20']:.2f} | {r[second[0] + '5']:.2f} "
                      f"| {r[second[0] + '20']:.2f} | {pr[0]} | {pr[1]} | {r['putatives_per_pair'] or 0:.0f} "
                      f"| {r['matches_per_pair'] or 0:.0f} |")
+    if doc.get("unscored"):
+        lines.append(f"\n{len(doc['unscored'])} listed pair(s) left out: no GT pose (t ≠ 0) or intrinsics to score "
+                     f"against (benchmark.json \"unscored\"), e.g. {doc['unscored'][0]}")
     return "\n".join(lines)
 
 
-def write_outputs(out: Path, per_row: dict[str, list[dict]], proto: Protocol, resize: int, source: str) -> dict:
+def write_outputs(out: Path, per_row: dict[str, list[dict]], proto: Protocol, resize: int, source: str,
+                  unscored: list[str] = ()) -> dict:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -73,7 +77,8 @@ def write_outputs(out: Path, per_row: dict[str, list[dict]], proto: Protocol, re
     doc = {"dcorr": dcorr_version(), "protocol": proto.name, "reference": proto.reference, "table": proto.table,
            "source": source,
            "resize": resize, "pose": asdict(proto.pose), "estimator": proto.pose.estimator,
-           "threshold": threshold_text(proto.pose), "rows": [summarise(name, pairs) for name, pairs in per_row.items()]}
+           "threshold": threshold_text(proto.pose), "rows": [summarise(name, pairs) for name, pairs in per_row.items()],
+           "unscored": list(unscored)}
     write_json(out / "benchmark.json", doc)
     flat = [{"row": name, **p} for name, pairs in per_row.items() for p in pairs]
     tmp = out / ".per_pair.parquet.tmp"

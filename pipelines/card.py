@@ -20,7 +20,7 @@ import io
 import json
 
 from dcorr.manifests.errors import DcorrError
-from dcorr.manifests.layout import CARD, CARD_MARK, CARD_PLOT, PRIVATE, PUBLIC, Layout
+from dcorr.manifests.layout import CARD, CARD_MARK, CARD_PLOT, MANIFESTS, PRIVATE, PUBLIC, SHARDS, Layout
 from dcorr.manifests.reader import Dataset, iter_tar, open_shard
 
 SIZES = ((1_000, "n<1K"), (10_000, "1K<n<10K"), (100_000, "10K<n<100K"), (1_000_000, "100K<n<1M"),
@@ -118,6 +118,15 @@ def _check_own_card(lay: Layout) -> None:
                              "merge it into the card afterwards); dcorr does not replace a file it did not write")
 
 
+def _check_no_stray_shards(lay: Layout, committed: list[str]) -> None:
+    """The upload's `shards/*.tar` would also send a tar no manifest commits (a killed build's): refused."""
+    stray = sorted(set(lay.shard_files_on_storage()) - set(committed))
+    if stray:
+        raise DcorrError(f"{lay.store.path(SHARDS)} holds {len(stray)} uncommitted tar(s) (e.g. {stray[0]}) that the "
+                         "upload's pattern would send: re-run the build that wrote the dataset (a resume removes them) "
+                         "or delete them")
+
+
 def card(root: str, license: str = "other", pretty_name: str | None = None) -> dict:
     """Write DIR/README.md and DIR/card.png; returns {'readme', 'plot', 'pairs', 'upload'}."""
     from dcorr.manifests import stats as st
@@ -132,10 +141,11 @@ def card(root: str, license: str = "other", pretty_name: str | None = None) -> d
     if not names:
         raise DcorrError(f"{root}: no ok pairs (no shards): there is nothing to publish (dcorr stats {root} says why)")
     _check_own_card(lay)
+    _check_no_stray_shards(lay, names)
     tab = st.load([root])
     rep = st.compute(tab, ["matcher", "domain"])
     n_ok = rep["overall"]["pairs_ok"]
-    files = [f"shards/{n}" for n in names] if len(names) <= LIST_MAX else ["shards/*.tar"]
+    files = [f"{SHARDS}/{n}" for n in names] if len(names) <= LIST_MAX else [f"{SHARDS}/*.tar"]
     header = {"license": license, "pretty_name": pretty_name or f"dcorr correspondences ({lay.url.rsplit('/', 1)[-1]})",
               "size_categories": [size_category(n_ok)], "tags": ["two-view-geometry", "correspondences", "dcorr",
                                                                   "webdataset"],
@@ -155,8 +165,8 @@ def card(root: str, license: str = "other", pretty_name: str | None = None) -> d
             "Each row's `__key__` is the pair key of its manifest row: the manifests (one row per attempted pair, ok "
             "or skipped, with counts, outlier ratios and status) join on it.\n\n"
             "```python\nimport datasets\nds = datasets.load_dataset(\"PATH_OR_REPO\", split=\"train\")\n"
-            "man = datasets.load_dataset(\"parquet\", data_files=\"PATH/manifests/*.parquet\", split=\"train\")"
-            "  # pair_key = __key__\n# on the Hub: data_files=\"hf://datasets/REPO/manifests/*.parquet\"\n```\n\n"
+            f"man = datasets.load_dataset(\"parquet\", data_files=\"PATH/{MANIFESTS}/*.parquet\", split=\"train\")"
+            f"  # pair_key = __key__\n# on the Hub: data_files=\"hf://datasets/REPO/{MANIFESTS}/*.parquet\"\n```\n\n"
             f"Publish the public files only:\n\n```bash\n{upload_command('.')}\n```\n\n"
             f"## Statistics\n\n{_stats_md(rep)}\n\n![outlier ratios]({CARD_PLOT})\n\n"
             f"## Provenance\n\n{_provenance(ds)}\n\nStatistics JSON (`dcorr stats --json`):\n\n```json\n"

@@ -51,6 +51,23 @@ def build(**kw):
     skipped = {k: v for k, v in c.items() if k != "ok"}
     typer.echo(f"{out}: {summary['pairs_ok']} ok pairs of {summary['pairs_attempted']} attempted, "
                f"{len(summary['shards'])} shards" + (f"; skipped: {json.dumps(skipped)}" if skipped else ""))
+    if summary["pairs_attempted"] and not summary["pairs_ok"]:
+        _nothing_built(out, skipped)
+
+
+INPUT_ERRORS = {"decode_error", "no_media", "error", "too_few_frames"}  # the input itself, not what it shows
+
+
+def _nothing_built(out: str, skipped: dict) -> None:
+    """No ok pair: say why in the last line; when every pair failed for one input error (a broken
+    video, a missing folder), that is the command failing (exit 1), not a dataset of skips."""
+    from dcorr.manifests.reader import read_manifests
+
+    reasons = {r["error"] for r in read_manifests(out, ["error"]).to_pylist()}
+    status = next(iter(skipped))
+    if len(skipped) == 1 and status in INPUT_ERRORS and len(reasons) == 1:
+        fail(f"no pair was built: every one is {status} ({next(iter(reasons))})", code=1)
+    typer.echo(f"no ok pair; why each was skipped: dcorr show {out} --status {status}")
 
 
 def _build_signature() -> inspect.Signature:
@@ -141,10 +158,10 @@ def _list(root: str, sort, status, limit) -> None:
 
     rows = list_keys(root, sort, status, limit)
     fmt = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
-    typer.echo(f"{'pair key':44} {'status':16} {'putative':>8} {'kept':>6} {'outl. GT':>8} {'outl. est':>9}")
+    typer.echo(f"{'pair key':44} {'status':16} {'putative':>8} {'kept':>6} {'outl. GT':>8} {'outl. est':>9}  reason")
     for r in rows:
         typer.echo(f"{r['pair_key']:44} {r['status']:16} {r['n_putative'] or 0:>8} {r['n_kept'] or 0:>6} "
-                   f"{fmt(r['outlier_ratio_gt']):>8} {fmt(r['outlier_ratio_est']):>9}")
+                   f"{fmt(r['outlier_ratio_gt']):>8} {fmt(r['outlier_ratio_est']):>9}  {r['error'] or ''}".rstrip())
     typer.echo(f"({len(rows)} shown; dcorr show {root} KEY --out pair.png draws one)")
 
 
@@ -192,13 +209,15 @@ def show(
 
 @app.command()
 def compact(root: Annotated[str, typer.Argument(help="dataset folder or URL")]):
-    """Merge the unit manifests into few Parquet files (rows unchanged; builds do this at scale)."""
+    """Merge the unit manifests — and the small compacted files a --compact-every build leaves — into few
+    Parquet files (rows unchanged; builds do this at scale)."""
     from dcorr.manifests.compact import compact as run
     from dcorr.manifests.lease import hold
 
     with hold(root):
         rep = run(root)
-    typer.echo(f"{root}: {rep['compacted_units']} unit manifests → {rep['files_written']} compacted file(s)")
+    merged = f"; {rep['merged_compact']} small compacted files merged into one" if rep.get("merged_compact") else ""
+    typer.echo(f"{root}: {rep['compacted_units']} unit manifests → {rep['files_written']} compacted file(s){merged}")
 
 
 @app.command()

@@ -157,8 +157,13 @@ def import_pairs(pairs: Annotated[Path, typer.Argument(help="pair list: img0 img
 
     if resize and resize_max:
         fail("give --resize W H or --resize-max L, not both")
+    from dcorr.datagen.conf import MAX_LONG_SIDE
+
     if resize and min(resize) < 16:
         fail(f"--resize {resize[0]} {resize[1]}: both sides ≥ 16 px")
+    if max([*(resize or ()), resize_max or 0]) > MAX_LONG_SIDE:
+        fail(f"--resize / --resize-max: at most {MAX_LONG_SIDE} px a side (an image that large is "
+             f"{MAX_LONG_SIDE ** 2 * 3 >> 20} MiB; the protocols use 640 × 480 and 1600)")
     _exists(pairs)
     _done(pairs_to_posed, out, pairs, images, out, list(resize) if resize else [resize_max] if resize_max else None)
 

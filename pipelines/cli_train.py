@@ -13,7 +13,7 @@ import typer
 
 from .app import app, fail, local_out_path
 from .conf import SPLITS, AblateConf, BuildConf
-from .options import collect, make, shown_default, typer_parameter
+from .options import checked, collect, make, shown_default, typer_parameter
 from .presets import options
 
 P = inspect.Parameter
@@ -157,7 +157,8 @@ def ablate(**kw):
     sources, spec = tuple(kw.pop("source") or ()), kw.pop("spec")
     if bool(sources) == bool(spec):
         fail("give the pre-training data as --source (repeatable) or --spec FILE.toml (a mixture), one of them")
-    conf = make(AblateConf, {k: v for k, v in own.items() if v is not None}, sources=sources,
+    own = checked(collect(AblateConf), {k: v for k, v in own.items() if v is not None})  # LO:HI → a range …
+    conf = make(AblateConf, own, sources=sources,
                 spec=str(Path(spec).resolve()) if spec else None,
                 settings=tuple(s.strip() for s in kw.pop("matchers").split(",") if s.strip()),
                 finetune_sources=tuple(kw.pop("finetune_source")), eval_sources=tuple(kw.pop("eval_source")),

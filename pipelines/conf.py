@@ -117,6 +117,10 @@ class AblateConf:
                                                        "help": "the endpoint is the mean of the evaluations at "
                                                        "fine-tuning steps in LO:HI (--eval-every; default: the last "
                                                        "3)"})
+    transfer_steps: tuple[float, float] | None = field(default=None, metadata={"flag": "transfer-steps", "min": 0,
+                                                       "help": "the pre-training contrast (GT inliers − none) over "
+                                                       "the evaluations at these steps, where initialisation matters "
+                                                       "(default: --endpoint-steps)"})
     device: str = field(default="auto", metadata={"flag": "device", "help": "auto | cpu | cuda[:N]"})
     workers: int | None = field(default=None, metadata={"flag": "workers", "min": 1, "help": "build processes"})
     jobs: int = field(default=1, metadata={"flag": "jobs", "min": 1, "help": "cells trained at once, one thread each "

@@ -42,8 +42,10 @@ def prepare_out(out: str, specs: list[SourceSpec], overwrite: bool, given: tuple
         raise BuildError(f"--overwrite: {out} holds files dcorr did not write ({_listed(foreign)}); remove them "
                          "yourself or use a new --out")
     lay.check_own_entries()
-    if lay.remote:  # the write test of a bucket: a small object, removed at once
-        probe = f"{LOCK}.probe"
+    if lay.remote:  # the write test of a bucket: a small object of this build's own (racers never share one)
+        import uuid
+
+        probe = f"{LOCK}.probe-{uuid.uuid4().hex[:12]}"
         lay.store.write_bytes(probe, b"dcorr")
         if lay.store.read_bytes(probe) != b"dcorr":
             raise BuildError(f"--out {out}: an object written there does not read back")

@@ -6,12 +6,11 @@ recorded in every run's config (`train.preset`).
   default  CorrFormer-Small, C = 128, the paper's batch / M / N, short runs (1 000 steps)
   tiny     sizes that run the whole `ablate` on 2 CPU cores in a few minutes: C = 16, M = 128,
            N = 256, tens of steps, batch 4, 8 pairs per build (for trying the path, not for results)
-  cpu      the budget at which CorrMAE beats the trivial predictors on 2 CPU cores (README,
-           "Experiment"): C = 32, M = 256, batch 8, 2 000 steps (~5 min), lr 2e-3, and two options that
-           are not the paper's — a kNN step in the decoder (--decoder-knn 8) and a random similarity
-           per image with image swaps (--augment 1) — without which one synthetic scene is memorised
-           (train loss falls, held-out loss stays above copy-nearest); fine-tuning C = 32, N = 256,
-           batch 8, 300 steps, evaluated every 50
+  cpu      the paper's CorrMAE at the budget of 2 CPU cores (experiment v4, docs/ablation.md): C = 32,
+           M = 256, batch 8, 2 000 steps (~4 min), lr 1e-3, no option that is not the paper's (the
+           kNN decoder and --augment stay options); pre-trained on many scenes it beats copy-nearest
+           held out (on one scene it memorises it); fine-tuning C = 32, N = 256, batch 8, 200 steps,
+           evaluated every 25
   paper    §4: CorrFormer L = 4 (Base), C = 128, k = 9 in both stages, π = 2; CorrMAE with AdamW lr
            1e-3, weight decay 0.05, cosine decay, batch 64, 100 epochs over the pre-training pairs,
            10 % warm-up (Point-MAE); fine-tuning with Adam lr 1e-3 at batch 32, N = 2000, 500 k
@@ -32,9 +31,8 @@ PRESETS: dict[str, dict[str, dict]] = {
     "tiny": {"pretrain": dict(_ARCH_SMALL, channels=16, steps=20, batch=4, num_kept=128, min_kept=16, lr=1e-3),
              "finetune": dict(_ARCH_SMALL, channels=16, steps=30, batch=4, num_corr=256, lr=1e-3),
              "build": {"max_pairs": 8}},
-    "cpu": {"pretrain": dict(_ARCH_SMALL, channels=32, steps=2000, batch=8, num_kept=256, min_kept=32, lr=2e-3,
-                             decoder_knn=8, augment=1.0),
-            "finetune": dict(_ARCH_SMALL, channels=32, steps=300, batch=8, num_corr=256, lr=1e-3, eval_every=50),
+    "cpu": {"pretrain": dict(_ARCH_SMALL, channels=32, steps=2000, batch=8, num_kept=256, min_kept=32, lr=1e-3),
+            "finetune": dict(_ARCH_SMALL, channels=32, steps=200, batch=8, num_corr=256, lr=1e-3, eval_every=25),
             "build": {}},
     "paper": {"pretrain": dict(_ARCH_SMALL, encoder="corrformer-base", epochs=100, batch=64, num_kept=512,
                                min_kept=64, lr=1e-3, weight_decay=0.05),

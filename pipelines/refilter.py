@@ -88,6 +88,21 @@ def _check_apart(src: str, dst: str) -> None:
             raise BuildError(f"--out {dst} overlaps the source dataset {src}: re-filter into a separate prefix")
 
 
+def _check_shards(ds: Dataset, rows: list[dict]) -> None:
+    """Every shard the source's ok rows name: a plain shard name of this dataset, a regular file."""
+    import os
+    import stat
+
+    from dcorr.manifests.layout import check_shard_name
+
+    for name in sorted({r["shard"] for r in rows if r["status"] == "ok"}):
+        check_shard_name(name, f"{ds.root} manifests")
+        if not ds.store.remote:
+            path = ds.store.path(ds.layout.shard_rel(name))
+            if os.path.lexists(path) and not stat.S_ISREG(os.lstat(path).st_mode):
+                raise BuildError(f"{path}: not a regular file (a FIFO, socket, device or link): not read")
+
+
 def refilter(src: str, dst: str, fconf: FilterConf, runtime: Runtime | None = None, quiet: bool = False) -> dict:
     """Re-filter every committed unit of `src` into `dst`; returns dst's dataset.json summary."""
     runtime = runtime or Runtime()
@@ -101,6 +116,7 @@ def refilter(src: str, dst: str, fconf: FilterConf, runtime: Runtime | None = No
         check_checkpoint(fconf.checkpoint)
     config = {"refilter": {"source": str(src), "source_config": ds.doc.get("config"), "filter": asdict(fconf)}}
     _check_apart(src, dst)
+    _check_shards(ds, rows)  # a `../` or FIFO shard is refused before DST gets a lock, a .tmp or a dataset.json
     prepare_out(dst, [], False, given=(src,))
     lay = Layout(dst)
     with hold(dst, new=True):

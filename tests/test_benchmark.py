@@ -209,8 +209,8 @@ def test_a_hostile_npz_is_refused_without_running_anything(tmp_path):
     (tmp_path / "root").mkdir()
     np.savez(npz, image_paths=_objects([Evil(), "a"]), intrinsics=np.zeros(2), poses=np.zeros(2),
              pair_infos=np.zeros(2))
-    one_line(dcorr("import", "megadepth-npz", str(npz), "--root", str(tmp_path / "root"), "--out", str(tmp_path / "x.json"),
-                   check=False), 2, "refused pickle global")
+    one_line(dcorr("import", "megadepth-npz", str(npz), "--root", str(tmp_path / "root"), "--out",
+                   str(tmp_path / "x.json"), check=False), 2, "refused pickle global")
     assert not marker.exists()
 
 

@@ -60,3 +60,35 @@ def test_the_docs_collate_snippet_runs_as_written(ds):
     # a batch comes from one loader worker (here: its share of the shards), each pair's own N kept
     assert shape and int(shape.group(1)) == len(counts) <= 8 and int(shape.group(2)) == max(counts)
     assert all(c in n for c in counts)
+
+
+def test_pad_collate_promotes_dtypes_and_copies_read_only_rows():
+    """Regression: a bool first pair turned the next pair's floats into bools; `datasets` rows (read-only
+    numpy) made torch warn on non-writable memory."""
+    import warnings
+
+    got = pad_collate([{"corr": np.ones((2, 4)), "x": np.array([True, False])},
+                       {"corr": np.ones((3, 4)), "x": np.array([0.25, 0.5, 0.75])}])
+    assert got["x"].dtype == torch.float64 and got["x"][1].tolist() == [0.25, 0.5, 0.75]
+    ro = np.ones((2, 4), np.float32)
+    ro.flags.writeable = False
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        out = pad_collate([{"corr": ro}, {"corr": ro}])
+    assert out["corr"].shape == (2, 2, 4)
+
+
+def test_pair_dataset_shuffles_by_seed_and_epoch_and_still_partitions_over_workers(ds):
+    """shuffle / seed / set_epoch: an epoch's order is fixed by (seed, epoch), another epoch gives another
+    order, and two workers still see every pair exactly once."""
+    plain = [s["key"] for s in PairDataset(str(ds))]
+
+    def order(seed, epoch, workers=0):
+        d = PairDataset(str(ds), shuffle=4, seed=seed)
+        d.set_epoch(epoch)
+        return [s["key"] for s in torch.utils.data.DataLoader(d, batch_size=None, num_workers=workers)]
+
+    assert order(0, 0) == order(0, 0) and sorted(order(0, 0)) == sorted(plain)
+    assert len({tuple(order(0, e)) for e in range(4)}) > 1 and order(0, 0) != plain
+    two = order(1, 2, workers=2)
+    assert sorted(two) == sorted(plain) and len(two) == len(set(two))

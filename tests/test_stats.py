@@ -64,7 +64,7 @@ def test_stats_equal_direct_computation(manifest_dir):
 
 def test_stats_cli_json_and_plot(manifest_dir, tmp_path):
     root, _ = manifest_dir
-    png = tmp_path / "p.png"
+    png = tmp_path.parent / f"{tmp_path.name}-p.png"  # beside the dataset: never into what stats reads
     p = dcorr("stats", str(root), str(root), "--by", "matcher,source", "--json", "--plot", str(png))
     rep = json.loads(p.stdout)
     assert rep["by"] == ["matcher", "source"] and len(rep["groups"]) == 6

@@ -191,7 +191,7 @@ def _sample(key: str, n: int, case: str) -> dict:
 
 
 CASES = [("nan", "corr.npy: 1600 value(s) not finite"), ("third_nan", "corr.npy: 532 value(s) not finite"),
-         ("huge", "beyond 4× the image side"), ("zero_K", "not an invertible intrinsics matrix"),
+         ("huge", "beyond 4× the image side"), ("zero_K", "focal lengths 0, 0 are outside"),
          ("string_K", "frame K is not a matrix of numbers"), ("nan_R", "gt.R is not a finite 3×3 matrix"),
          ("gt_nan", "gt_err.npy: 1 value(s) not a finite distance ≥ 0"),
          ("gt_negative", "gt_err.npy: 1 value(s) not a finite distance ≥ 0")]
