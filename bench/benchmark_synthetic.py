@@ -2,7 +2,7 @@
 the SuperGlue / LoFTR text format and LoFTR's MegaDepth scene-info .npz, each imported with `dcorr
 import` and benchmarked with the command as written, under each protocol.
 
-    python bench/benchmark_synthetic.py [--out DIR] [--scene default@13] [--pairs 40]
+    .venv/bin/python bench/benchmark_synthetic.py [--out DIR] [--scene default@13] [--pairs 40] [--list-only]
 """
 from __future__ import annotations
 
@@ -47,18 +47,28 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("out/benchmark-synthetic"))
     ap.add_argument("--scene", default="default@13")
     ap.add_argument("--pairs", type=int, default=40)
+    ap.add_argument("--list-only", action="store_true", help="write and import the pair list, run no benchmark")
     a = ap.parse_args()
     lst = write_list(a.out, a.scene, a.pairs)
     posed = a.out / "posed.json"
     cmds = [[DCORR, "import", "pairs", str(lst), "--images", str(a.out / "images"), "--out", str(posed)]]
+    if a.list_only:
+        run_all(cmds)
+        return
     rows = ["--matcher", "sift-nn+ransac", "--matcher", "sift-ratio+ransac", "--matcher", "xfeat-lighterglue+ransac"]
     for proto in ("superglue", "loftr", "oanet", "gluefactory"):
         cmds.append([DCORR, "benchmark", "--source", str(posed), *rows, "--protocol", proto, "--out",
                      str(a.out / proto), "--quiet"])
+    run_all(cmds)
+
+
+def run_all(cmds: list[list[str]]) -> None:
     for c in cmds:
         print("$ " + " ".join(Path(x).name if x == DCORR else x for x in c), flush=True)
         p = subprocess.run(c, text=True, capture_output=True)
         print(p.stdout.strip() or p.stderr.strip(), flush=True)
+        if p.returncode:
+            sys.exit(p.returncode)
 
 
 if __name__ == "__main__":

@@ -15,6 +15,39 @@ app.add_typer(import_app, name="import")
 weights_app = typer.Typer(help="offline weights of the learned matchers", invoke_without_command=True)
 app.add_typer(weights_app, name="weights")
 
+export_app = typer.Typer(help="Write a dcorr dataset as hloc's features.h5 / matches.h5, a COLMAP database, or an "
+                         "OANet HDF5 dump.", no_args_is_help=True)
+app.add_typer(export_app, name="export")
+
+
+def _export(fmt: str, root: str, out: Path) -> None:
+    from .export import export
+
+    rep = export(fmt, root, out)
+    typer.echo(f"{out}: {json.dumps(rep)}")
+
+
+EXPORT_ROOT = Annotated[str, typer.Argument(help="a dcorr dataset folder")]
+EXPORT_OUT = Annotated[Path, typer.Option(parser=local_out_path, help="a new or empty folder")]
+
+
+@export_app.command("hloc")
+def export_hloc(root: EXPORT_ROOT, out: EXPORT_OUT):
+    """features.h5 + matches.h5 (every putative) + pairs.txt, hloc's layout."""
+    _export("hloc", root, out)
+
+
+@export_app.command("colmap")
+def export_colmap(root: EXPORT_ROOT, out: EXPORT_OUT):
+    """database.db (pycolmap): cameras, images, keypoints, putative matches, the kept set as two-view geometry."""
+    _export("colmap", root, out)
+
+
+@export_app.command("oanet")
+def export_oanet(root: EXPORT_ROOT, out: EXPORT_OUT):
+    """An OANet / CLNet HDF5 dump (xs, ys, Rs, ts, … per pair) of the pairs with intrinsics and GT."""
+    _export("oanet", root, out)
+
 
 def _done(fn, out: Path, *args, folder: bool = False) -> None:
     """Run an importer; its ImporterError (or an unreadable file) is one line. Its --out goes through

@@ -35,12 +35,24 @@ def _out(help_: str) -> P:
                                                                             parser=local_out_path)])
 
 
-def _shown(o) -> str:
-    d = shown_default(o)
-    return "" if d in ("none", '""') else f" (default {d})"
+def preset_default(cmd: str, o) -> str:
+    """What an option of `cmd` is when not given: the default preset's value (which may differ from
+    the config dataclass's), as --help and the docs' tables state it."""
+    from .presets import values
+
+    v = values(cmd, "default", {}).get(o.key, o.default) if cmd in ("pretrain", "finetune", "eval") else o.default
+    return shown_default(replace(o, default=v))
 
 
-def _generated(opts, prefix: str = "", what: str = "") -> list[P]:
+def _shown(o, cmd: str | None = None) -> str:
+    d = preset_default(cmd, o) if cmd else shown_default(o)
+    if d in ("none", '""'):
+        return ""
+    return f" (default {d}" + (": the default preset's; --preset changes it)" if cmd in ("pretrain", "finetune")
+                               else ")")
+
+
+def _generated(opts, prefix: str = "", what: str = "", cmd: str | None = None) -> list[P]:
     """Typer parameters for options (default None: the preset's value); prefix renames (finetune_)."""
     out = []
     for o in opts:
@@ -48,7 +60,7 @@ def _generated(opts, prefix: str = "", what: str = "") -> list[P]:
             continue
         key = prefix + o.key
         off = f"no-{key.replace('_', '-')}" if o.kind == "bool" and prefix else o.off
-        out.append(typer_parameter(replace(o, key=key, off=off), default=None, help_suffix=what or _shown(o)))
+        out.append(typer_parameter(replace(o, key=key, off=off), default=None, help_suffix=what or _shown(o, cmd)))
     return out
 
 
@@ -239,7 +251,7 @@ def _ablate_signature() -> inspect.Signature:
 
 def _signature(cmd: str) -> inspect.Signature:
     head = [SHARDS, _out("run folder"), PRESET]
-    return inspect.Signature(head + _generated(options(cmd)) + [SELECT, SUBSET, QUIET])
+    return inspect.Signature(head + _generated(options(cmd), cmd=cmd) + [SELECT, SUBSET, QUIET])
 
 
 def _eval_signature() -> inspect.Signature:
@@ -250,7 +262,7 @@ def _eval_signature() -> inspect.Signature:
             P("protocol", P.KEYWORD_ONLY, default=None, annotation=Annotated[Optional[str], typer.Option(
                 help="superglue | loftr | oanet | gluefactory: the robust estimator and threshold rule of a "
                 "paper's code (--estimator / --pose-th / --pose-px override it)")])]
-    return inspect.Signature(head + _generated(options("eval")) + [SUBSET])
+    return inspect.Signature(head + _generated(options("eval"), cmd="eval") + [SUBSET])
 
 
 pretrain.__signature__ = _signature("pretrain")

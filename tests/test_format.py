@@ -201,6 +201,27 @@ def test_the_docs_generated_tables_are_the_generated_ones():
             "dcorr.pipelines.doc_blocks README.md docs/*.md"
 
 
+def test_every_command_has_a_table_and_its_rows_are_its_help():
+    """Every command (imports, exports, weights included) has a generated table; each row's flag is in
+    the command's --help, the help keeps `[poselib]` (Rich ate it as markup), and a default the
+    tables state is what runs (pretrain's --batch: the default preset's 64, not the dataclass's 32)."""
+    import re
+
+    from dcorr.pipelines.doc_blocks import blocks, commands
+    from dcorr.pipelines.presets import train_conf
+
+    tables = blocks()
+    for name in commands():
+        table = tables[f"cmd-{name.replace(' ', '-')}"]
+        out = dcorr(*name.split(), "--help", env={**__import__("os").environ, "COLUMNS": "300"}).stdout
+        for flag in re.findall(r"^\| `(--[a-z0-9-]+)`", table, re.M):
+            assert flag in out, (name, flag)
+    assert "dcorr[poselib]" in dcorr("eval", "--help", env={**__import__("os").environ, "COLUMNS": "300"}).stdout
+    row = next(r for r in tables["cmd-pretrain"].splitlines() if r.startswith("| `--batch`"))
+    assert row.split("|")[2].strip() == "64 (the default preset's)" == \
+        f"{train_conf('pretrain', 'default', 'x', (), {}).loader.batch} (the default preset's)"
+
+
 def test_many_unit_manifests_read_as_one_table_with_old_files_and_filters(tmp_path):
     """Unit files are read file by file (at 20 000 files a pyarrow.dataset scan took 38 s and 3.2 GB in
     `stats`, most of it group-bys over 20 000 chunks): values, old-schema nulls, filters, and the hint."""

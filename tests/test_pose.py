@@ -147,3 +147,22 @@ def test_a_pixel_threshold_is_divided_by_the_protocols_focal():
     assert conf.threshold_for((500.0, 999.0, 999.0, 600.0)) == pytest.approx(1 / 550)  # SuperGlue: fx0, fy1
     assert PoseConf(threshold_px=1.0).threshold_for((500.0, 520.0, 540.0, 560.0)) == pytest.approx(1 / 530)
     assert PoseConf(threshold=2e-3).threshold_for((500.0, 500.0, 500.0, 500.0)) == 2e-3  # normalised rule
+
+
+def test_a_51_opencv_is_named_once_in_one_line(capsys):
+    """pyproject excludes opencv 5.1.*; installed anyway, the first RANSAC call says so once."""
+    pose._WARNED.clear()
+    assert pose.warn_broken_opencv("5.1.0") and not pose.warn_broken_opencv("5.1.0")
+    assert not pose.warn_broken_opencv("5.0.0") and not pose.warn_broken_opencv("4.12.0")
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "opencv-contrib-python-headless!=5.1.*" in err
+
+
+def test_the_pinned_range_excludes_51():
+    import tomllib
+
+    from helpers import REPO
+
+    deps = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["dependencies"]
+    assert any(d.startswith("opencv-contrib-python-headless") and "!=5.1.*" in d for d in deps)
+    assert not cv2.__version__.startswith("5.1.")
