@@ -13,6 +13,7 @@ pairs each), evaluation on held-out wide@11–14 (30 pairs each) and the real st
                  each needs at 80 % power (one-sided) — from which the main run's design is fixed
   --part main    the pre-registered `dcorr ablate` run (its command, seeds, endpoints: docs/ablation.md),
                  then the sanity target on held-out rooms of the pre-training domain
+  --part curves  the main run's AP per arm and fine-tuning step (means over its cells)
 
     python bench/ablation_v4.py --part pilot|main [--out DIR] [--data DIR]
 """
@@ -199,9 +200,22 @@ def part_main(out: Path, data: Path) -> None:
     held_rooms(data, sorted((out / "runs").glob("pre-sift-nn_gt-s*")))
 
 
+def part_curves(out: Path) -> None:
+    """The main run's AP curves: per arm and step, the mean over its cells (from cells/*.json)."""
+    cells = [json.loads(p.read_text()) for p in sorted((out / "cells").glob("*.json"))]
+    arms = list(dict.fromkeys(c["setting"] for c in cells))
+    steps = sorted({p["step"] for c in cells for p in c["curve"]})
+    print("| step | " + " | ".join(arms) + " |")
+    print("|---:|" + "---:|" * len(arms))
+    for s in steps:
+        vals = [np.mean([p["ap"] for c in cells if c["setting"] == a for p in c["curve"] if p["step"] == s])
+                for a in arms]
+        print(f"| {s} | " + " | ".join(f"{100 * v:.2f}" for v in vals) + " |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--part", choices=("pilot", "main"), required=True)
+    ap.add_argument("--part", choices=("pilot", "main", "curves"), required=True)
     ap.add_argument("--out", type=Path, default=Path("out/v4"))
     ap.add_argument("--data", type=Path, default=None)
     a = ap.parse_args()
@@ -209,6 +223,8 @@ def main() -> None:
     data = a.data or a.out / "data"
     if a.part == "pilot":
         part_pilot(a.out / "pilot", data)
+    elif a.part == "curves":
+        part_curves(a.out / "main")
     else:
         part_main(a.out / "main", data)
 

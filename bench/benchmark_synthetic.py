@@ -55,7 +55,8 @@ def main() -> None:
     if a.list_only:
         run_all(cmds)
         return
-    rows = ["--matcher", "sift-nn+ransac", "--matcher", "sift-ratio+ransac", "--matcher", "xfeat-lighterglue+ransac"]
+    # as the references run them: every putative straight to the protocol's estimator
+    rows = ["--matcher", "sift-nn+none", "--matcher", "sift-ratio+none", "--matcher", "xfeat-lighterglue+none"]
     for proto in ("superglue", "loftr", "oanet", "gluefactory"):
         cmds.append([DCORR, "benchmark", "--source", str(posed), *rows, "--protocol", proto, "--out",
                      str(a.out / proto), "--quiet"])

@@ -96,6 +96,9 @@ class UnitConf:
     upscale: bool = field(default=False, metadata={"flag": "upscale", "help": "enlarge images smaller than --resize "
                           "to it, as SuperGlue's --resize, LoFTR's and glue-factory's test loaders do (default: "
                           "only shrink)"})
+    resize_interp: str = field(default="area", metadata={"flag": "resize-interp", "choices": ("area", "linear"),
+                               "help": "shrinking: area (cv2.INTER_AREA) | linear (cv2.resize's default, as SuperGlue "
+                               "and LoFTR resize); enlarging is always linear"})
     min_motion_px: float = field(default=2.0, metadata={"flag": "min-motion", "min": 0.0, "help":
                                  "median motion (true under GT, else the filter's inliers') below this (px) → static"})
     min_matches: int = field(default=30, metadata={"flag": "min-matches", "min": 8, "help":

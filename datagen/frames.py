@@ -66,16 +66,18 @@ def make_frame(index: int, image: np.ndarray, long_side: int | None, orig_size: 
     return Frame(index=index, image=small, orig_size=tuple(orig_size or (w, h)), scale=scale, **kw)
 
 
-def enlarge(frame: Frame, long_side: int | None) -> Frame:
-    """--upscale: a frame smaller than long_side enlarged to it, size round(w·s) × round(h·s) with
-    cv2.INTER_LINEAR (SuperGlue's process_resize and cv2.resize, LoFTR's test loader). Only the
-    matching image changes: correspondences, depth and labels stay in original pixels."""
+def rescale(frame: Frame, long_side: int | None, upscale: bool = False, interp: str = "linear") -> Frame:
+    """The protocols' resize of a frame read at its original size: to long_side, enlarging only with
+    `upscale` (cv2.INTER_LINEAR), shrinking with cv2.INTER_LINEAR (SuperGlue's process_resize +
+    cv2.resize, LoFTR's test loader) or INTER_AREA; size round(w·s) × round(h·s). Only the matching
+    image changes: correspondences, depth and labels stay in original pixels."""
     w, h = frame.orig_size
-    if not long_side or max(w, h) >= long_side:
+    if not long_side or max(w, h) == long_side or (max(w, h) < long_side and not upscale):
         return frame
     scale = long_side / max(w, h)
+    area = scale < 1 and interp == "area"
     frame.image = cv2.resize(frame.image, (max(1, round(w * scale)), max(1, round(h * scale))),
-                             interpolation=cv2.INTER_LINEAR)
+                             interpolation=cv2.INTER_AREA if area else cv2.INTER_LINEAR)
     frame.scale = scale
     return frame
 

@@ -17,7 +17,7 @@ from dcorr.manifests.errors import StoreError
 
 from .conf import Runtime, UnitConf
 from .matchers import LEARNED, make_matcher
-from .frames import enlarge
+from .frames import rescale
 from .sources import read_frames
 from .worker import Unit, UnitAborted, abort_if_fatal, base_row, pair_key, process_pair
 from .writer import UnitWriter
@@ -73,10 +73,11 @@ class UnitRun:
     def _run(self) -> dict:
         needed = sorted({f for p in self.pairs for f in p})
         try:
-            for idx, frame in read_frames(self.unit.source, needed, self.conf.resize or None, self.conf.seed,
-                                          self.conf.max_pixels):
-                if self.conf.upscale and not isinstance(frame, str):
-                    frame = enlarge(frame, self.conf.resize)
+            linear = self.conf.resize_interp == "linear" or self.conf.upscale  # the protocols' resampling
+            for idx, frame in read_frames(self.unit.source, needed, None if linear else self.conf.resize or None,
+                                          self.conf.seed, self.conf.max_pixels):
+                if linear and not isinstance(frame, str):
+                    frame = rescale(frame, self.conf.resize, self.conf.upscale, self.conf.resize_interp)
                 self.add_frame(idx, frame)
             self.flush_batch()
             self.drain(everything=True)

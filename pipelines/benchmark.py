@@ -90,8 +90,8 @@ def _build(row: Row, source: str, out: Path, proto: Protocol, resize: int, seed:
     from .spec import make_conf
 
     data = out / "data" / row.data
-    conf = make_conf([source], matcher=row.matcher, filter=row.filter, resize=resize, upscale=proto.upscale, seed=seed,
-                     **proto.matcher_options(row.matcher), **BUILD_GATES)
+    conf = make_conf([source], matcher=row.matcher, filter=row.filter, resize=resize, upscale=proto.upscale,
+                     resize_interp=proto.resize_interp, seed=seed, **proto.matcher_options(row.matcher), **BUILD_GATES)
     main(conf, data, quiet=quiet, execution=ExecConf(workers=workers, device=device))
     return data
 

@@ -37,7 +37,7 @@ def _as_run(cmd: str) -> list[str]:
         args[0] = str(bin_ / "dcorr")
     elif args[0] == ".venv/bin/python":
         args[0] = sys.executable
-    return [str(REPO / a) if a.startswith("bench/") else a for a in args]
+    return [str(REPO / a) if a.startswith(("bench/", "examples/")) else a for a in args]
 
 
 def test_the_tour_runs_as_printed(tmp_path):

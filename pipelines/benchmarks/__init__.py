@@ -45,7 +45,9 @@ def protocols_table() -> str:
         poselib = p.pose.estimator == "poselib"
         prob = "PoseLib's default" if poselib else f"{p.pose.prob:g}"
         iters = "PoseLib's default" if poselib else (f"{p.pose.max_iters}" if p.pose.max_iters else "OpenCV's 1000")
-        side = f"long side {p.resize}{', enlarging' if p.upscale else ''}" if p.resize else "original size"
+        side = (f"long side {p.resize}{', enlarging' if p.upscale else ''}, "
+                f"{'cv2.INTER_LINEAR' if p.resize_interp == 'linear' else 'INTER_AREA shrinking'}") if p.resize \
+            else "original size"
         cut = "none (PoseLib)" if poselib else f"{p.pose.distance:g}"
         rows.append(f"| `{p.name}` | {p.pose.estimator} | {threshold_text(p.pose)} | {prob} | {iters} | "
                     f"{p.pose.precision} | {cut} | {side} | {p.table.upper()} | {p.reference} |")

@@ -14,6 +14,7 @@ class Protocol:
     table: str  # "auc" | "map": what the paper's table reports first
     reference: str  # where the settings come from
     upscale: bool = False  # images smaller than `resize` are enlarged to it (SuperGlue, LoFTR, glue-factory)
+    resize_interp: str = "area"  # shrinking: cv2.INTER_AREA, or "linear" (cv2.resize's default: SuperGlue, LoFTR)
     matcher_side: dict = field(default_factory=dict)  # learned matcher → its input long side under this protocol
 
     def pose_with(self, given: dict) -> PoseConf:

@@ -20,6 +20,7 @@ PROTOCOL = Protocol(
                   focal_rule="fx0fy1", precision="float32", px_units="original"),
     resize=840,  # MegaDepth-1500 (ScanNet-1500: --resize 640, imported at 640 × 480)
     upscale=True,
+    resize_interp="linear",
     table="auc",
     reference="zju3dv/LoFTR src/utils/metrics.py estimate_pose, relative_pose_error, error_auc",
     matcher_side={"loftr-outdoor": 840, "loftr-indoor": 840},  # LoFTR's MegaDepth test size

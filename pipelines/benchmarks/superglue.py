@@ -20,6 +20,7 @@ PROTOCOL = Protocol(
                   focal_rule="fx0fy1", precision="float64", px_units="input"),
     resize=1600,  # YFCC (ScanNet: --resize 640, its images imported at 640 × 480)
     upscale=True,
+    resize_interp="linear",
     table="auc",
     reference="magicleap/SuperGluePretrainedNetwork match_pairs.py, models/utils.py estimate_pose, pose_auc",
 )

@@ -88,7 +88,7 @@ def test_refilter_refuses_an_output_inside_its_source_and_writes_nothing_for_a_b
 def test_import_mvimgnet_refuses_an_output_inside_its_root(tmp_path):
     root = tmp_path / "mv"
     (root / "cat" / "obj" / "sparse" / "0").mkdir(parents=True)
-    one_line(dcorr("import", "mvimgnet", str(root), "--out", str(root / "cat"), check=False), 2, "inside the MVImgNet")
+    one_line(dcorr("import", "mvimgnet", str(root), "--out", str(root / "cat"), check=False), 2, "overlaps the input")
     assert sorted(p.name for p in (root / "cat").iterdir()) == ["obj"]
 
 
@@ -96,11 +96,12 @@ def test_a_full_disk_on_a_file_output_is_one_line_and_the_old_file_is_kept(small
     """Regression: `select --out` / `show --out` on a full disk were an OSError traceback."""
     with tmpfs(tmp_path / "fs", "size=64k") as fs:
         keep = fs / "sub.json"
-        keep.write_text("old")
+        dcorr("select", str(small), "--select", "count=1", "--out", str(keep))  # dcorr's own: may be replaced
+        old = keep.read_bytes()
         (fs / "fill").write_bytes(b"\0" * (60 << 10))
         p = dcorr("select", str(small), "--select", "count=4", "--out", str(keep), check=False)
         one_line(p, 2, "No space left on device")
-        assert keep.read_text() == "old" and not list(fs.glob(".*.tmp"))
+        assert keep.read_bytes() == old and not list(fs.glob(".*.tmp"))
 
 
 def test_a_full_disk_during_a_build_leaves_no_exit_traceback(tmp_path):

@@ -42,7 +42,8 @@ def test_spec_and_posed_paths_cannot_be_pipes(tmp_path):
     posed.write_text(json.dumps({"format": "dcorr-posed/1", "frames": [{"image": "a.png",
                                                                         "depth": f"pipe:touch {marker}"},
                                                                        {"image": "b.png"}]}))
-    dcorr("build", "--source", str(posed), "--out", str(tmp_path / "o2"), "--quiet")
+    p = dcorr("build", "--source", str(posed), "--out", str(tmp_path / "o2"), "--quiet", check=False)
+    assert p.returncode == 1 and "no pair was built" in p.stderr  # every pair refused for one input error
     (row,) = manifest(tmp_path / "o2")
     assert row["status"] == "error" and "not a local path" in row["error"] and not marker.exists()
 
@@ -156,7 +157,9 @@ def test_fifos_never_hang_a_reader(small, tmp_path):
     frames[1]["image"] = "img_fifo.png"
     os.mkfifo(tmp_path / "img_fifo.png")
     (tmp_path / "p.json").write_text(json.dumps({"format": "dcorr-posed/1", "frames": frames, "pairs": [[0, 1]]}))
-    dcorr("build", "--source", str(tmp_path / "p.json"), "--out", str(tmp_path / "o"), "--quiet", timeout=120)
+    p = dcorr("build", "--source", str(tmp_path / "p.json"), "--out", str(tmp_path / "o"), "--quiet", timeout=120,
+              check=False)
+    assert p.returncode == 1 and "not a regular file" in p.stderr  # the one pair's input error, and no hang
     (row,) = manifest(tmp_path / "o")
     assert row["status"] == "decode_error" and "not a regular file" in row["error"]
 
