@@ -32,6 +32,7 @@ from dcorr.manifests.errors import DcorrError
 from dcorr.model.conf import mix_ratio
 
 from .conf import BASELINE, COPY_INIT, GT_REFERENCE, POSITIVE_CONTROL, SETTING_FILTERS, AblateConf
+from .intervals import seeds_needed
 
 PRETRAIN_ON = {"none": "all", "ransac": "kept", "gt": "gt"}  # a setting's FILTER → what CorrMAE reads
 EVAL_KEYS = ("n_pairs", "n_ap", "num_corr", "ap", "f1", "f1_of_means", "f1_logit", "precision", "recall", "auc5",
@@ -352,21 +353,6 @@ PILOT_SEEDS = 4  # σ from 2 seeds is too rough to plan with
 PILOT_SEED_OFFSET = 100  # the pilot's pre-training seeds: never the main run's (its cells are not reused)
 
 
-def seeds_needed(sd_diff: float, delta: float, power: float = 0.8, alpha: float = 0.05, cap: int = 10_000,
-                 sided: int = 2) -> int:
-    """Seeds for a paired t-test (two-sided, or one-sided in a known direction) of a difference `delta`
-    at `power`, when the per-seed paired difference has SD `sd_diff`: the smallest S with
-    (t₁₋α/sided,S−1 + t_power,S−1) · sd / √S ≤ Δ."""
-    import numpy as np
-    from scipy import stats
-
-    if not sd_diff > 0:
-        return 2
-    S = np.arange(2, cap)
-    ok = (stats.t.ppf(1 - alpha / sided, S - 1) + stats.t.ppf(power, S - 1)) * sd_diff / np.sqrt(S) <= delta
-    return int(S[np.argmax(ok)]) if ok.any() else cap
-
-
 PILOT_CONTRASTS = ((GT_REFERENCE, BASELINE, "pre-training contrast (GT inliers − none)"),
                    (POSITIVE_CONTROL, GT_REFERENCE, "positive control (100 % outliers − GT inliers)"))
 
@@ -403,4 +389,4 @@ def pilot(conf: AblateConf, out: Path, delta: float, quiet: bool = False) -> str
     return "\n".join(lines)
 
 
-__all__ = ["AblateConf", "PILOT_SEEDS", "PILOT_SEED_OFFSET", "main", "parse_setting", "pilot", "seeds_needed"]
+__all__ = ["AblateConf", "PILOT_SEEDS", "PILOT_SEED_OFFSET", "main", "parse_setting", "pilot"]

@@ -14,7 +14,7 @@ import numpy as np
 from dcorr.model.metrics import oanet_map, pose_auc
 
 from .conf import BASELINE, COPY_INIT, GT_REFERENCE, POSITIVE_CONTROL
-from .intervals import spearman, t95, t_interval
+from .intervals import seeds_needed, spearman, t95, t_interval
 
 PER_PAIR = {"ap": "ap", "f1": "f", "f1_logit": "f_logit"}  # endpoint → the per-pair record it averages
 THRESH = {"5": 0, "10": 1, "20": 2}
@@ -201,8 +201,6 @@ def outlier_curve(rows: dict) -> dict:
     t-interval of the mean slope over seeds (not a bootstrap, which undercovers at 4 seeds); Spearman's
     ρ of the arm means is descriptive only. And adjacent arms (by outlier ratio) paired by seed, each
     with the seeds its measured Δ would need at 80 % power."""
-    from .ablate import seeds_needed
-
     pre = sorted((r for s, r in rows.items() if s not in (BASELINE, COPY_INIT) and r.get("input_outlier_gt")
                   is not None), key=lambda r: r["input_outlier_gt"])
     out = {"arms": len(pre), "slope": None, "lo": None, "hi": None, "seeds": 0, "rho": None, "adjacent": []}

@@ -57,3 +57,19 @@ def spearman(x, y) -> float:
     if np.ptp(x) == 0 or np.ptp(y) == 0:
         return float("nan")
     return float(stats.spearmanr(x, y).statistic)
+
+
+def seeds_needed(sd_diff: float, delta: float, power: float = 0.8, alpha: float = 0.05, cap: int = 10_000,
+                 sided: int = 2) -> int:
+    """Seeds for a paired t-test (two-sided, or one-sided in a known direction) of a difference `delta`
+    at `power`, when the per-seed paired difference has SD `sd_diff`: the smallest S with
+    (t₁₋α/sided,S−1 + t_power,S−1) · sd / √S ≤ Δ."""
+    import numpy as np
+    from scipy import stats
+
+    if not sd_diff > 0:
+        return 2
+    # the normal approximation ((z + z)·sd / Δ)² with z + z ≤ 3 bounds S from above, well within 2× + 10
+    S = np.arange(2, max(3, min(cap, int(2 * (3.0 * sd_diff / delta) ** 2) + 10)) if delta > 0 else cap)
+    ok = (stats.t.ppf(1 - alpha / sided, S - 1) + stats.t.ppf(power, S - 1)) * sd_diff / np.sqrt(S) <= delta
+    return int(S[np.argmax(ok)]) if ok.any() else cap

@@ -120,7 +120,7 @@ def test_the_controlled_mix_reads_the_requested_outlier_ratio(tmp_path):
 def test_seeds_needed_follows_the_paired_t_power_formula():
     """Hand computation: paired SD 0.7 points, Δ = 1 point. S = 6: (t.975,5 = 2.571 + t.80,5 = 0.920)
     × 0.7 / √6 = 0.998 ≤ 1; S = 5: (2.776 + 0.941) × 0.7 / √5 = 1.163 > 1."""
-    from dcorr.pipelines.ablate import seeds_needed
+    from dcorr.pipelines.intervals import seeds_needed
 
     assert seeds_needed(0.007, 0.01) == 6
     assert seeds_needed(0.007, 0.02) == 4  # S = 4: (3.182 + 0.978) × 0.7 / 2 = 1.456 ≤ 2; S = 3: 2.23 > 2

@@ -63,7 +63,7 @@ def test_a_pair_list_imports_and_benchmarks_with_aucs_from_the_per_pair_errors(t
     assert doc["pairs"] == [[0, 1], [2, 3], [4, 5]] and len(doc["frames"]) == 6
     out = tmp_path / "bench"
     p = dcorr("benchmark", "--source", str(posed), "--matcher", "sift-ratio+none", "--matcher", "sift-nn+ransac",
-              "--protocol", "superglue", "--out", str(out), "--quiet", "--workers", "1")
+              "--protocol", "superglue", "--no-upscale", "--out", str(out), "--quiet", "--workers", "1")
     assert "| sift-ratio+none | 3 |" in p.stdout and "| sift-nn+ransac | 3 |" in p.stdout
     rep = json.loads((out / "benchmark.json").read_text())
     rows = pq.read_table(out / "per_pair.parquet").to_pylist()

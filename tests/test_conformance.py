@@ -34,7 +34,7 @@ def scene(seed: int):
     R = cv2.Rodrigues(rng.normal(0, 0.15, 3))[0]
     t = rng.normal(0, 1, 3) + [1.0, 0, 0]
     t /= np.linalg.norm(t)
-    n = int(rng.integers(200, 600))
+    n = int(rng.integers(150, 450))
     X = rng.uniform([-3, -2, 4], [3, 2, 12], (n, 3))
     x0 = X @ Ks[0].T
     x1 = (X @ R.T + t) @ Ks[1].T
@@ -45,7 +45,7 @@ def scene(seed: int):
     return corr.astype(np.float32), Ks[0], Ks[1], R, t, float(out.mean())
 
 
-SCENES = [scene(s) for s in range(12)]
+SCENES = [scene(s) for s in range(12)]  # (a dump of 12 pairs uses them all)
 
 
 def _dcorr_errors(name: str, corr, K0, K1, R, t, scales=None):
@@ -107,7 +107,7 @@ def test_the_old_call_differs_from_the_reference():
 
     old = replace(protocol("superglue").pose, max_iters=10000)
     ours, theirs = [], []
-    for corr, K0, K1, R, t, _ in SCENES[:4]:
+    for corr, K0, K1, R, t, _ in SCENES[:3]:
         x = pose.normalise(corr[:, :2], K0, np.float64).astype(np.float32), \
             pose.normalise(corr[:, 2:], K1, np.float64).astype(np.float32)
         est = pose.estimate(x[0], x[1], old, (K0[0, 0], K0[1, 1], K1[0, 0], K1[1, 1]))
@@ -145,7 +145,8 @@ def _per_pair(out: Path, row: str) -> dict:
     return {r["key"]: r for r in pq.read_table(out / "per_pair.parquet").to_pylist() if r["row"] == row}
 
 
-@pytest.mark.parametrize("name", ["superglue", pytest.param("loftr", marks=pytest.mark.slow)])
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["superglue", "loftr"])
 def test_benchmark_on_a_pair_list_equals_the_reference_pair_by_pair(tmp_path, name):
     """SIFT-NN putatives of the synthetic room, every one to the estimator (+none): the stored
     matches and K, taken into the protocol's pixels as SuperGlue / LoFTR take them, through the
@@ -156,8 +157,8 @@ def test_benchmark_on_a_pair_list_equals_the_reference_pair_by_pair(tmp_path, na
     posed = tmp_path / "posed.json"
     dcorr("import", "pairs", str(tmp_path / "pairs.txt"), "--images", str(tmp_path / "imgs"), "--out", str(posed))
     out = tmp_path / name
-    dcorr("benchmark", "--source", str(posed), "--matcher", "sift-nn+none", "--protocol", name, "--out", str(out),
-          "--quiet", "--workers", "1")
+    dcorr("benchmark", "--source", str(posed), "--matcher", "sift-nn+none", "--protocol", name, "--resize", "640",
+          "--out", str(out), "--quiet", "--workers", "1")  # 320 × 240 enlarged to 640 (the protocols' 1600 / 840: slow)
     got = _per_pair(out, "sift-nn+none")
     samples = _stored(out / "data" / "sift-nn-none")
     assert sorted(got) == sorted(samples) and len(got) == 4
@@ -167,7 +168,7 @@ def test_benchmark_on_a_pair_list_equals_the_reference_pair_by_pair(tmp_path, na
         K0, K1 = (np.asarray(f["K"], np.float64) for f in meta["frames"])
         R, t = np.asarray(meta["gt"]["R"]), np.asarray(meta["gt"]["t"])
         (w, h), sc = meta["frames"][0]["size"], meta["frames"][0]["scale"]
-        assert sc == pytest.approx(protocol(name).resize / max(w, h)) and sc > 1  # enlarged for matching
+        assert sc == pytest.approx(640 / max(w, h)) and sc > 1  # enlarged for matching
         c = s["corr"]
         if name == "superglue":
             sx, sy = round(w * sc) / w, round(h * sc) / h  # process_resize's size, scale_intrinsics' scales

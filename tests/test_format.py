@@ -2,6 +2,8 @@
 a stored hash that pins the bytes, compaction, and that nothing outside layout.py spells a path."""
 from __future__ import annotations
 
+import os
+
 import hashlib
 import io
 import json
@@ -211,12 +213,16 @@ def test_every_command_has_a_table_and_its_rows_are_its_help():
     from dcorr.pipelines.presets import train_conf
 
     tables = blocks()
-    for name in commands():
-        table = tables[f"cmd-{name.replace(' ', '-')}"]
-        out = dcorr(*name.split(), "--help", env={**__import__("os").environ, "COLUMNS": "300"}).stdout
-        for flag in re.findall(r"^\| `(--[a-z0-9-]+)`", table, re.M):
-            assert flag in out, (name, flag)
-    assert "dcorr[poselib]" in dcorr("eval", "--help", env={**__import__("os").environ, "COLUMNS": "300"}).stdout
+    os.environ["COLUMNS"] = "300"  # Rich wraps the help to the terminal: wide enough for whole flags
+    try:
+        for name in commands():
+            table = tables[f"cmd-{name.replace(' ', '-')}"]
+            out = dcorr(*name.split(), "--help").stdout
+            for flag in re.findall(r"^\| `(--[a-z0-9-]+)`", table, re.M):
+                assert flag in out, (name, flag)
+        assert "dcorr[poselib]" in dcorr("eval", "--help").stdout
+    finally:
+        os.environ.pop("COLUMNS")
     row = next(r for r in tables["cmd-pretrain"].splitlines() if r.startswith("| `--batch`"))
     assert row.split("|")[2].strip() == "64 (the default preset's)" == \
         f"{train_conf('pretrain', 'default', 'x', (), {}).loader.batch} (the default preset's)"

@@ -120,7 +120,8 @@ def test_pairs_by_overlap_are_exactly_those_in_range(tmp_path):
 
 def test_overlap_pairs_need_depth_and_poses(plane_video, tmp_path):
     out = tmp_path / "o"
-    dcorr("build", "--source", str(plane_video), "--out", str(out), "--pairs", "overlap", "--quiet")
+    p = dcorr("build", "--source", str(plane_video), "--out", str(out), "--pairs", "overlap", "--quiet", check=False)
+    assert p.returncode == 1 and "no pair was built" in p.stderr  # the one source failed for one reason
     (row,) = manifest(out)
     assert row["status"] == "error" and "--pairs overlap needs poses and depth" in row["error"]
 
@@ -137,7 +138,7 @@ def test_megadepth_import_gives_poses_depth_and_overlap_pairs(tmp_path):
     frames = [0, 8, 16, 24, 32, 40]
     truth = {"A": _megadepth_scene(tmp_path, "A", "small", frames),
              "B": _megadepth_scene(tmp_path, "B", "small@5", frames[:4])}
-    out = tmp_path / "A.json"
+    out = tmp_path.parent / f"{tmp_path.name}-A.json"  # beside the MegaDepth root, never inside it
     dcorr("import", "megadepth", str(tmp_path), "--scene", "A", "--out", str(out), "--overlap", "0.5:0.85",
           "--min-covisible", "20")
     doc = json.loads(out.read_text())
@@ -160,10 +161,11 @@ def test_megadepth_import_gives_poses_depth_and_overlap_pairs(tmp_path):
     assert rows and all(r["label_kind"] == "reprojection" and r["gate"] == "gt" for r in rows)
     assert {(r["frame0"], r["frame1"]) for r in manifest(ds)} == set(want)
     assert all(0.05 < r["outlier_ratio_gt"] < 0.99 for r in rows)
-    dcorr("import", "megadepth", str(tmp_path), "--scene", "B", "--out", str(tmp_path / "B.json"), "--min-covisible",
-          "20")
-    assert len(json.loads((tmp_path / "B.json").read_text())["frames"]) == 4
-    p = dcorr("import", "megadepth", str(tmp_path), "--scene", "C", "--out", str(tmp_path / "C.json"), check=False)
+    out_b = tmp_path.parent / f"{tmp_path.name}-B.json"
+    dcorr("import", "megadepth", str(tmp_path), "--scene", "B", "--out", str(out_b), "--min-covisible", "20")
+    assert len(json.loads(out_b.read_text())["frames"]) == 4
+    p = dcorr("import", "megadepth", str(tmp_path), "--scene", "C", "--out", str(tmp_path.parent / "C.json"),
+              check=False)
     assert p.returncode == 2 and "no such scene folder" in p.stderr
 
 
