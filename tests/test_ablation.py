@@ -24,6 +24,7 @@ def data(tmp_path_factory) -> dict:
     return out
 
 
+@pytest.mark.slow
 def test_eval_uses_the_training_n_and_the_same_n_of_every_pair(data, tmp_path):
     ft = tmp_path / "ft"
     dcorr("finetune", "--shards", str(data["train"]), "--out", str(ft), "--preset", "tiny", "--steps", "2",
@@ -127,6 +128,7 @@ def test_seeds_needed_follows_the_paired_t_power_formula():
     assert seeds_needed(0.0, 0.01) == 2
 
 
+@pytest.mark.slow
 def test_finetune_eval_every_records_the_endpoint_over_steps(data, tmp_path):
     ft = tmp_path / "ft"
     dcorr("finetune", "--shards", str(data["train"]), "--out", str(ft), "--preset", "tiny", "--steps", "4",

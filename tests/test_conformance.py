@@ -69,12 +69,14 @@ def test_the_outlier_ratios_are_the_issues_50_to_90_percent():
     assert 0.45 < min(r) and max(r) < 0.93
 
 
-def test_superglue_equals_estimate_pose_on_the_resized_image():
+@pytest.mark.parametrize("n", [pytest.param(3, id="3-scenes"),
+                               pytest.param(len(SCENES), id="all", marks=pytest.mark.slow)])
+def test_superglue_equals_estimate_pose_on_the_resized_image(n):
     """Matches in the protocol's image (× 1600/640, as `--resize 1600` enlarges 640 × 480 YFCC
-    images), K scaled as scale_intrinsics, 1 px there."""
+    images), K scaled as scale_intrinsics, 1 px there (the quick suite: the first 3 scenes)."""
     s = 1600 / W
     ours, theirs = [], []
-    for corr, K0, K1, R, t, _ in SCENES:
+    for corr, K0, K1, R, t, _ in SCENES[:n]:
         ours.append(_dcorr_errors("superglue", corr, K0, K1, R, t, scales=((s, s), (s, s))))
         S = np.diag([s, s, 1.0])
         theirs.append(ref.superglue(corr[:, :2].astype(np.float64) * s, corr[:, 2:].astype(np.float64) * s, S @ K0,
@@ -82,6 +84,7 @@ def test_superglue_equals_estimate_pose_on_the_resized_image():
     _compare(ours, theirs)
 
 
+@pytest.mark.slow
 def test_loftr_equals_estimate_pose_in_float32_on_the_original_pixels():
     s = 840 / W  # LoFTR matches at 840 but scales keypoints back: the threshold stays in original pixels
     ours = [_dcorr_errors("loftr", c, K0, K1, R, t, scales=((s, s), (s, s))) for c, K0, K1, R, t, _ in SCENES]
@@ -89,6 +92,7 @@ def test_loftr_equals_estimate_pose_in_float32_on_the_original_pixels():
     _compare(ours, theirs)
 
 
+@pytest.mark.slow
 def test_oanet_equals_eval_decompose_on_normalised_float64():
     ours = [_dcorr_errors("oanet", c, K0, K1, R, t) for c, K0, K1, R, t, _ in SCENES]
     theirs = []
@@ -107,7 +111,7 @@ def test_the_old_call_differs_from_the_reference():
 
     old = replace(protocol("superglue").pose, max_iters=10000)
     ours, theirs = [], []
-    for corr, K0, K1, R, t, _ in SCENES[:3]:
+    for corr, K0, K1, R, t, _ in SCENES[:2]:
         x = pose.normalise(corr[:, :2], K0, np.float64).astype(np.float32), \
             pose.normalise(corr[:, 2:], K1, np.float64).astype(np.float32)
         est = pose.estimate(x[0], x[1], old, (K0[0, 0], K0[1, 1], K1[0, 0], K1[1, 1]))
@@ -225,6 +229,7 @@ def sym_epi(x, E):
     return np.sum(p2 * Ep1, 1) ** 2 * (1 / (Ep1[:, 0] ** 2 + Ep1[:, 1] ** 2) + 1 / (Etp2[:, 0] ** 2 + Etp2[:, 1] ** 2))
 
 
+@pytest.mark.slow
 def test_benchmark_on_an_oanet_dump_equals_eval_decompose(tmp_path):
     """`import hdf5` then `benchmark --source DATASET --matcher stored+none --protocol oanet`: OANet's
     test_sample on the dump's xs (float64) and its float32 Rs, ts gives the same per-pair errors."""

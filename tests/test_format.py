@@ -79,6 +79,7 @@ def test_shard_tars_are_the_bytes_webdatasets_shardwriter_writes(tmp_path, maxco
     assert where == sorted(where) and len(set(where)) == len(names)
 
 
+@pytest.mark.slow
 def test_rebuilds_on_one_machine_are_byte_identical_whatever_workers_and_threads(tmp_path):
     """The determinism a build promises: same machine type, same library versions, same seed → the
     same bytes, whatever --workers or the BLAS / OpenMP thread count."""
@@ -125,6 +126,7 @@ def test_codec_agrees_with_plain_tarfile_and_numpy(small):
         assert rows[k]["n_putative"] == len(s["corr"]) and rows[k]["n_kept"] == s["kept"].sum()
 
 
+@pytest.mark.slow
 def test_compaction_keeps_rows_and_resume(plane_video, tmp_path):
     out = tmp_path / "many"
     args = ["build", "--source", str(plane_video), "--out", str(out), "--unit-pairs", "1", "--quiet", "--workers", "1"]

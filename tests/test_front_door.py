@@ -54,6 +54,7 @@ def test_the_card_refuses_a_stray_tar_its_upload_would_send(ds, tmp_path):
     assert not (d / "README.md").exists()
 
 
+@pytest.mark.slow
 def test_compact_merges_the_small_compacted_files_of_a_compact_every_1_build(tmp_path):
     """Regression: `dcorr compact` never merged the compact-*.parquet files --compact-every 1 leaves."""
     out = tmp_path / "o"

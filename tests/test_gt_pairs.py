@@ -44,6 +44,7 @@ def _hard_posed(folder: Path) -> Path:
     return folder / "hard.json"
 
 
+@pytest.mark.slow
 def test_wide_baseline_pairs_with_true_matches_are_kept_by_the_gt_gate(tmp_path):
     """Regression: MAGSAC's < 30 inliers used to drop these pairs (too_few_matches) although GT-true
     matches exist; the GT now decides (gate gt) and the filter's result is only recorded."""

@@ -146,15 +146,15 @@ def test_tum_and_scannet_imports_agree_with_the_synthetic_source(tmp_path):
     (tum / "rgb.txt").write_text("# rgb\n" + "\n".join(rgb_txt) + "\n")
     (tum / "depth.txt").write_text("\n".join(depth_txt) + "\n")
     (tum / "groundtruth.txt").write_text("\n".join(gt_txt) + "\n")
-    dcorr("import", "tum", str(tum), "--out", str(tum / "posed.json"), "--sensor", "fr3")
-    doc = json.loads((tum / "posed.json").read_text())
+    dcorr("import", "tum", str(tum), "--out", str(tmp_path / "tum.json"), "--sensor", "fr3")
+    doc = json.loads((tmp_path / "tum.json").read_text())
     for f in doc["frames"]:
         f["K"] = K.tolist()  # the renderer's camera instead of the fr3 sensor's
-    (tum / "posed.json").write_text(json.dumps(doc))
-    dcorr("import", "scannet", str(scan), "--out", str(scan / "posed.json"))
+    (tmp_path / "tum.json").write_text(json.dumps(doc))
+    dcorr("import", "scannet", str(scan), "--out", str(tmp_path / "scannet.json"))
     common = ["--quiet", "--stride", "1", "--gaps", "1,2", "--filter", "none", "--workers", "1"]
-    dcorr("build", "--source", str(tum / "posed.json"), "--out", str(tmp_path / "a"), *common)
-    dcorr("build", "--source", str(scan / "posed.json"), "--out", str(tmp_path / "b"), *common)
+    dcorr("build", "--source", str(tmp_path / "tum.json"), "--out", str(tmp_path / "a"), *common)
+    dcorr("build", "--source", str(tmp_path / "scannet.json"), "--out", str(tmp_path / "b"), *common)
     # the same frames straight from the renderer (stride 10 = the frames above)
     dcorr("build", "--source", "synthetic:default", "--out", str(tmp_path / "c"), "--quiet", "--stride", "10",
           "--gaps", "10,20", "--filter", "none", "--max-pairs", "1000", "--workers", "1")

@@ -48,6 +48,7 @@ def test_aliases_follow_the_card():
     assert LEARNED == set(W.MATCHER_FILES)  # every learned matcher has its weight files listed
 
 
+@pytest.mark.slow
 def test_missing_weights_fail_at_once_naming_file_and_path(tmp_path):
     env = {**os.environ, "TORCH_HOME": str(tmp_path / "empty")}
     p = dcorr("build", "--source", "synthetic:default", "--out", str(tmp_path / "o"), "--matcher", "loftr",
@@ -62,6 +63,7 @@ def test_missing_weights_fail_at_once_naming_file_and_path(tmp_path):
     assert p.returncode != 0 and "xfeat.pt" in p.stderr  # the extractor file is checked too
 
 
+@pytest.mark.slow
 def test_weights_listing_reports_missing_files(tmp_path):
     env = {**os.environ, "TORCH_HOME": str(tmp_path)}
     import json
@@ -102,6 +104,7 @@ def test_image_tensor_sizes_and_coordinates_round_trip():
     assert t2.shape == (1, 3, 96, 88) and s2 == (88 / 90, 96 / 100)  # no upscaling, cut to multiples of 8
 
 
+@pytest.mark.slow
 def test_loftr_plumbing_with_random_weights(frames):
     """RANDOM weights: tests shapes, batching and coordinate plumbing only, not match quality."""
     from dcorr.datagen.matchers.learned import LoFTRMatcher
@@ -139,6 +142,7 @@ def test_xfeat_has_far_fewer_true_outliers_than_sift_nn(tmp_path):
 
 
 @needs["xfeat-lighterglue"]
+@pytest.mark.slow
 def test_xfeat_features_reused_and_batch_equals_single(frames):
     m = make_matcher(MatcherConf(name="xfeat-lighterglue"), Runtime(device="cpu"))
     fa, fb = (m.features(f) for f in frames)

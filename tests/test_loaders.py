@@ -48,6 +48,7 @@ def test_pair_dataset_gives_every_committed_pair_once_over_workers(ds):
     np.testing.assert_array_equal(one["corr"].numpy(), ours[one["key"]]["corr"])
 
 
+@pytest.mark.slow
 def test_the_docs_collate_snippet_runs_as_written(ds):
     text = (REPO / "docs" / "storage.md").read_text()
     code = re.search(r"<!-- snippet:collate -->\n```python\n(.*?)```", text, re.S).group(1)

@@ -137,6 +137,7 @@ print("HEAVY", heavy)
 """
 
 
+@pytest.mark.slow
 def test_inspection_commands_import_no_torch(tmp_path):
     """--help, stats, verify, select, show (listing), compact and card run without importing torch
     (a command's start-up was ~2.5 s of torch and OpenCV imports), in a process of their own."""
@@ -154,6 +155,7 @@ def test_inspection_commands_import_no_torch(tmp_path):
     assert "HEAVY []" in p.stdout, p.stdout[-500:]
 
 
+@pytest.mark.slow
 def test_a_sift_build_imports_no_torch(tmp_path):
     """A SIFT + RANSAC build (every process of it) runs without torch: its import was ~1.3 s of a
     short build's serial part, paid once in the CLI and once per pool worker."""

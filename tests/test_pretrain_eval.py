@@ -109,6 +109,7 @@ def test_the_report_scores_the_model_on_the_masks_the_predictors_see(tmp_path, m
     assert all(np.array_equal(a.masked, b.masked) for a, b in zip(held.sets, again.sets, strict=True))
 
 
+@pytest.mark.slow
 def test_pretrain_eval_shards_writes_the_report_and_its_curve(tmp_path):
     tr, ev = tmp_path / "tr", tmp_path / "ev"
     dcorr("build", "--source", "synthetic:small@1", "--out", str(tr), "--max-pairs", "4", "--quiet", "--workers", "1")

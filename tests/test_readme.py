@@ -8,6 +8,7 @@ import os
 import re
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -20,7 +21,8 @@ pytestmark = pytest.mark.slow
 def tour_commands() -> list[str]:
     text = (REPO / "README.md").read_text()
     tour = text.split("## A tour in ten commands", 1)[1].split("\n## ", 1)[0]
-    return [ln[2:].split("   #", 1)[0].strip() for ln in tour.splitlines() if ln.startswith("$ ")]
+    # each line ends in its wall time as a shell comment ("  # 8.4 s", "  # 4 min 23 s")
+    return [re.sub(r"\s+#\s[\d. mins]*$", "", ln[2:]).strip() for ln in tour.splitlines() if ln.startswith("$ ")]
 
 
 def python_block() -> str:
@@ -45,8 +47,10 @@ def test_the_tour_runs_as_printed(tmp_path):
     assert len(cmds) >= 10 and cmds[0].startswith("dcorr build")
     env = {**os.environ, "GLOG_minloglevel": "2"}
     for cmd in cmds:
+        t0 = time.perf_counter()
         p = subprocess.run(_as_run(cmd), cwd=tmp_path, capture_output=True, text=True, env=env, timeout=1800)
         assert p.returncode == 0, f"$ {cmd}\n{p.stdout[-2000:]}\n{p.stderr[-2000:]}"
+        print(f"tour {time.perf_counter() - t0:8.1f} s  $ {cmd}\n{p.stdout[-3000:]}")  # pytest -s: the README's
     assert (tmp_path / "out" / "demo" / "README.md").is_file()
     code = python_block() + "\nprint(len(ds), ds[0]['__key__'])\n"
     p = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, env=env, timeout=600)

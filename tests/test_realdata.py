@@ -215,7 +215,17 @@ def test_image_folder_intrinsics_are_picked_up(shared_data, tmp_path):
     assert np.allclose(s["meta"]["frames"][0]["K"], K) and np.allclose(s["meta"]["frames"][1]["K"], K)
 
 
-def test_opencv_ransac_solves_every_real_pair_under_the_reference_call(shared_data, tmp_path):
+@pytest.fixture(scope="module")
+def rig_pairs(shared_data, tmp_path_factory) -> dict[str, dict]:
+    """The 13 real stereo pairs of the chessboard rig, SIFT ratio matches, every sample decoded."""
+    tmp = tmp_path_factory.mktemp("rig")
+    posed = tmp / "rig.json"
+    dcorr("import", "stereo", str(shared_data / "stereo_chessboard" / "gt.json"), "--out", str(posed))
+    out, _ = build(tmp, posed, extra=["--matcher", "sift-ratio"])
+    return read_samples(out)
+
+
+def test_opencv_ransac_solves_every_real_pair_under_the_reference_call(rig_pairs):
     """OpenCV 5.1's five-point RANSAC raises `solvePoly: Assertion … > DBL_EPSILON` on most of these
     real stereo pairs (SIFT ratio matches, SuperGlue's call: K-normalised float64, 1 px, prob 0.99999,
     OpenCV's 1 000 iterations); 5.0, 4.x and 3.4 raise on none. pyproject excludes 5.1.*, so under
@@ -228,11 +238,8 @@ def test_opencv_ransac_solves_every_real_pair_under_the_reference_call(shared_da
     from dcorr.model.transforms import pose_inputs
     from dcorr.pipelines.benchmarks import protocol
 
-    posed = tmp_path / "rig.json"
-    dcorr("import", "stereo", str(shared_data / "stereo_chessboard" / "gt.json"), "--out", str(posed))
-    out, _ = build(tmp_path, posed, extra=["--matcher", "sift-ratio"])
-    raised, failures, n = [], [], 0
-    for key, s in sorted(read_samples(out).items()):
+    raised, failures = [], []
+    for key, s in sorted(rig_pairs.items()):
         inp = pose_inputs(s["meta"])
         p0, p1, K0, K1 = pose.protocol_frames(s["corr"], inp["K"], inp["scales"], protocol("superglue").pose)
         x0, x1 = pose.normalise(p0, K0, np.float64), pose.normalise(p1, K1, np.float64)
@@ -244,7 +251,45 @@ def test_opencv_ransac_solves_every_real_pair_under_the_reference_call(shared_da
         est = pose.estimate_pixels(s["corr"], inp["K"], protocol("superglue").pose, inp["scales"], inp["sizes"])
         if est.failure and est.failure.startswith("opencv:"):
             failures.append(key)
-        n += 1
-    print(f"OpenCV {cv2.__version__}: cv2.RANSAC raised on {len(raised)} of {n} real pairs")
-    assert n == 13
+    print(f"OpenCV {cv2.__version__}: cv2.RANSAC raised on {len(raised)} of {len(rig_pairs)} real pairs")
+    assert len(rig_pairs) == 13
     assert raised == [] and failures == [], f"OpenCV {cv2.__version__} raised on {raised}"
+
+
+@pytest.mark.parametrize("name", ["superglue", "loftr", "oanet"])
+def test_each_protocol_equals_its_reference_code_on_real_pairs(rig_pairs, name):
+    """Issue 36's "on real pairs": the 13 real rig pairs (2 000-odd SIFT ratio putatives each, every
+    one to the estimator) scored by dcorr's protocol and by the reference procedure written out in
+    tests/references.py from the stored pixels, K and GT (R, t): per-pair errors to 1e-6°, failures
+    identical."""
+    import numpy as np
+
+    import references as ref
+    from dcorr.model import pose
+    from dcorr.model.transforms import pose_inputs
+    from dcorr.pipelines.benchmarks import protocol
+
+    conf = protocol(name).pose
+    ours, theirs = [], []
+    for _, s in sorted(rig_pairs.items()):
+        inp, gt = pose_inputs(s["meta"]), s["meta"]["gt"]
+        R, t = np.asarray(gt["R"], np.float64), np.asarray(gt["t"], np.float64)
+        est = pose.estimate_pixels(s["corr"], inp["K"], conf, inp["scales"], inp["sizes"])
+        ours.append(pose.errors(R, t, est, conf.error_rule) if est.ok else None)
+        c, (K0, K1) = np.asarray(s["corr"]), inp["K"]
+        if name == "superglue":
+            (sx0, sy0), (sx1, sy1) = inp["scales"] or ((1.0, 1.0), (1.0, 1.0))
+            theirs.append(ref.superglue(c[:, :2] * [sx0, sy0], c[:, 2:] * [sx1, sy1], np.diag([sx0, sy0, 1]) @ K0,
+                                        np.diag([sx1, sy1, 1]) @ K1, R, t))
+        elif name == "loftr":
+            theirs.append(ref.loftr(c[:, :2], c[:, 2:], K0, K1, R, t))
+        else:
+            x = c.astype(np.float64)
+            theirs.append(ref.oanet((x[:, :2] - K0[[0, 1], [2, 2]]) / K0[[0, 1], [0, 1]],
+                                    (x[:, 2:] - K1[[0, 1], [2, 2]]) / K1[[0, 1], [0, 1]], R, t))
+    assert len(ours) == 13
+    assert [o is None for o in ours] == [r is None for r in theirs]
+    diff = max((abs(a - b) for o, r in zip(ours, theirs, strict=True) if o is not None
+                for a, b in zip(o, r, strict=True)), default=0.0)
+    print(f"{name}: {sum(o is not None for o in ours)} of 13 real pairs estimated, max |Δ error| {diff:.2e}°")
+    assert diff < 1e-6, diff
