@@ -5,8 +5,9 @@ EXPR is `;`-separated clauses:
   domain=indoor,outdoor    matcher=sift-nn    source_kind=video    label_kind=epipolar    filter=ransac
   outlier_gt=0.2:0.9       outlier_est=:0.5   n_kept=100:          (ranges LO:HI, inclusive, either side open)
   count=1000               seed=0             (a seeded draw of COUNT pairs)
-Only `ok` pairs are selectable. The draw orders pairs by a hash of (seed, pair key), so for one filter
-and seed, count=1000 ⊂ count=2000 ⊂ …: nested subsets for scale studies, at no rebuild cost.
+Only `ok` pairs are selectable. The draw orders pairs by a hash of (seed, the dataset's position in
+the list, pair key) — not its path: a copy elsewhere draws the same pairs —, so for one filter and
+seed, count=1000 ⊂ count=2000 ⊂ …: nested subsets for scale studies, at no rebuild cost.
 """
 from __future__ import annotations
 
@@ -84,9 +85,10 @@ def _rank(keys: list[str], seed: int) -> np.ndarray:
 
 def select(roots: list[str | Path], sel: Selection) -> pa.Table:
     """Rows (root, shard, pair_key, …) of the selected ok pairs, across datasets."""
-    tables = []
+    tables, resolved = [], []
     for root in roots:
         root = str(root) if is_url(str(root)) else str(Path(root).resolve())
+        resolved.append(root)
         try:
             dset = Dataset(root)
         except DatasetError as e:
@@ -106,7 +108,9 @@ def select(roots: list[str | Path], sel: Selection) -> pa.Table:
         tables.append(t.append_column("root", pa.array([root] * len(t), pa.string())))
     t = pa.concat_tables(tables) if tables else pa.table({})
     if sel.count is not None and len(t) > sel.count:
-        ids = [f"{r}/{k}" for r, k in zip(t["root"].to_pylist(), t["pair_key"].to_pylist(), strict=False)]
+        # (the dataset's position in the list, key): a copy of a dataset elsewhere draws the same pairs
+        pos = {r: i for i, r in reversed(list(enumerate(resolved)))}
+        ids = [f"{pos[r]}/{k}" for r, k in zip(t["root"].to_pylist(), t["pair_key"].to_pylist(), strict=False)]
         order = np.argsort(_rank(ids, sel.seed), kind="stable")[:sel.count]
         t = t.take(pa.array(np.sort(order)))
     return t

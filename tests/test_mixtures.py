@@ -121,3 +121,17 @@ def test_mixture_weights_set_the_resampled_draw(mixture):
     for u, wi in zip(urls, w, strict=False):
         name = Path(u).name
         assert wi == ok[name] * (3.0 if name.startswith("s001") else 1.0)
+
+
+def test_a_seeded_draw_does_not_depend_on_where_the_dataset_lies(mixture, tmp_path):
+    """Regression: the draw hashed the dataset's absolute path with each key, so the README's
+    `select … count=10;seed=0` printed other pairs in another folder (the tour's test folder)."""
+    import shutil
+
+    copy = tmp_path / "elsewhere" / "ds"
+    shutil.copytree(mixture, copy)
+    sel = parse("count=5;seed=3")
+    here, there = (select([d], sel)["pair_key"].to_pylist() for d in (mixture, copy))
+    assert len(here) == 5 and here == there
+    both = select([mixture, copy], parse("count=6;seed=3"))  # two datasets: still told apart by position
+    assert len(set(zip(both["root"].to_pylist(), both["pair_key"].to_pylist(), strict=True))) == 6

@@ -14,6 +14,7 @@ World axes follow OpenCV cameras: x right, y down, z forward.
 from __future__ import annotations
 
 import math
+import zlib
 from dataclasses import dataclass, replace
 from functools import lru_cache
 
@@ -169,7 +170,7 @@ def _texture(name: str) -> np.ndarray:
             img = np.repeat(img[..., None], 3, axis=2)
         img = img[..., :3]
     except Exception:  # fallback: seeded multi-scale noise, still texture-rich for SIFT
-        rng = np.random.default_rng(abs(hash(name)) % 2**32)
+        rng = np.random.default_rng(zlib.crc32(name.encode()))  # not hash(): salted per process
         img = sum(cv2.resize(rng.random((s, s)).astype(np.float32), (512, 512)) for s in (8, 32, 128))
         img = np.repeat((img / 3 * 255)[..., None], 3, axis=2)
     return img.astype(np.float32)
