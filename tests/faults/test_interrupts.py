@@ -15,11 +15,22 @@ from helpers import EXE, dcorr, manifest, one_line
 pytestmark = pytest.mark.faults
 
 
+def _as_from_a_terminal() -> None:
+    """In the child before exec: SIGINT deliverable, as from a terminal. A test runner started as a
+    background job of a non-interactive shell (CI scripts) has SIGINT ignored, every child inherits
+    that, and Python then rightly keeps ignoring it: the build finished with exit 0 (CI, SIGINT)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+def _start(args) -> subprocess.Popen:
+    return subprocess.Popen([EXE, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True, preexec_fn=_as_from_a_terminal)
+
+
 def _interrupted_build(out, sig):
     """Start a build, signal it once two units are committed; (args, returncode, stderr)."""
     args = ["build", "--out", str(out), "--max-pairs", "60", "--unit-pairs", "2", "--workers", "2", "--quiet"]
-    p = subprocess.Popen([EXE, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                         start_new_session=True)
+    p = _start(args)
     deadline = time.time() + 120
     while time.time() < deadline and len(list((out / "manifests").glob("*.parquet"))) < 2:
         time.sleep(0.05)
@@ -53,8 +64,7 @@ def test_interrupt_at_any_moment_is_one_line(tmp_path, sig):
     for k, delay in enumerate((0.3, 0.7, 1.0, 1.3, 1.7, 2.2, 3.0)):
         out = tmp_path / f"o{k}"
         args = ["build", "--out", str(out), "--max-pairs", "40", "--unit-pairs", "2", "--workers", "2", "--quiet"]
-        p = subprocess.Popen([EXE, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                             start_new_session=True)
+        p = _start(args)
         time.sleep(delay)
         os.killpg(p.pid, sig)
         _, err = p.communicate(timeout=60)
