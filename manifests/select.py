@@ -85,10 +85,10 @@ def _rank(keys: list[str], seed: int) -> np.ndarray:
 
 def select(roots: list[str | Path], sel: Selection) -> pa.Table:
     """Rows (root, shard, pair_key, …) of the selected ok pairs, across datasets."""
-    tables, resolved = [], []
-    for root in roots:
+    tables, pos = [], {}  # pos: each dataset's first position in the list
+    for i, root in enumerate(roots):
         root = str(root) if is_url(str(root)) else str(Path(root).resolve())
-        resolved.append(root)
+        pos.setdefault(root, i)
         try:
             dset = Dataset(root)
         except DatasetError as e:
@@ -109,7 +109,6 @@ def select(roots: list[str | Path], sel: Selection) -> pa.Table:
     t = pa.concat_tables(tables) if tables else pa.table({})
     if sel.count is not None and len(t) > sel.count:
         # (the dataset's position in the list, key): a copy of a dataset elsewhere draws the same pairs
-        pos = {r: i for i, r in reversed(list(enumerate(resolved)))}
         ids = [f"{pos[r]}/{k}" for r, k in zip(t["root"].to_pylist(), t["pair_key"].to_pylist(), strict=False)]
         order = np.argsort(_rank(ids, sel.seed), kind="stable")[:sel.count]
         t = t.take(pa.array(np.sort(order)))

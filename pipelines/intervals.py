@@ -12,12 +12,10 @@ fixed (the same for every arm), so pair difficulty cancels in a difference.
 from __future__ import annotations
 
 import math
-from functools import lru_cache
 
 import numpy as np
 
 
-@lru_cache(maxsize=256)  # a report asks for the same few df thousands of times
 def t95(df: int) -> float:
     """Student's t 95 % quantile: the one-sided 95 % bound of a contrast with a known direction."""
     from scipy import stats
@@ -25,7 +23,6 @@ def t95(df: int) -> float:
     return float(stats.t.ppf(0.95, df))
 
 
-@lru_cache(maxsize=256)
 def t975(df: int) -> float:
     """Student's t 97.5 % quantile at `df` degrees of freedom (scipy.stats), at every seed count."""
     from scipy import stats
